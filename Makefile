@@ -1,0 +1,35 @@
+# StiseBench: `make demo` and `make test` do all set-up on a fresh machine.
+PYTHON  ?= python3.11
+VENV    ?= .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+# Headless rendering: EGL (Mesa llvmpipe on CPU, the GPU where there is one). Override with MUJOCO_GL=osmesa|glfw.
+export MUJOCO_GL ?= egl
+# A CPU build of torch may lie on local disk; let pip see it where it exists.
+ifneq ($(wildcard /opt/wheels),)
+export PIP_FIND_LINKS ?= /opt/wheels
+endif
+
+.PHONY: setup demo test test-all bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/stise demo
+
+test: setup
+	$(PY) -m pytest
+
+test-all: setup
+	$(PY) -m pytest -m ''
+
+bench: setup
+	$(PY) -m benchmarks --out benchmarks/results.json
+
+clean:
+	rm -rf $(VENV) .pytest_cache

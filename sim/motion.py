@@ -1,0 +1,148 @@
+"""Tooltip-space motion: minimum-jerk interpolation and IK tracking at a fixed control rate.
+
+:class:`MotionController` turns tooltip poses into joint targets (through :class:`~sim.ik.IKSolver`,
+warm-started from the previous solution) and steps the physics between control ticks. It is the
+one path by which scripts, the Gymnasium environment and tests move the instruments and the
+endoscope.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from sim.ik import IKSolver, UnreachableError
+from sim.scene import ARMS, ECM, SurgicalScene
+
+
+def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
+    """Minimum-jerk time scaling ``10 s^3 - 15 s^4 + 6 s^5`` of normalised time ``s`` in [0, 1]."""
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s ** 2)
+
+
+def interpolate_pose(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray,
+                     s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pose at scaled time ``s`` in [0, 1] between two poses: linear position, slerp rotation."""
+    a = float(min_jerk(s))
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
+    return (1 - a) * np.asarray(p0) + a * np.asarray(p1), slerp(a).as_matrix()
+
+
+class MotionController:
+    """Drive the arms of a scene towards tooltip poses with IK at `control_hz`.
+
+    Parameters
+    ----------
+    scene : SurgicalScene
+    control_hz : float
+        Rate of IK updates; physics steps run in between (``1 / (control_hz * timestep)`` each).
+    rng : numpy.random.Generator, optional
+        Seeds of the IK solvers' random restarts (default: a fixed generator).
+
+    Examples
+    --------
+    >>> scene = SurgicalScene()
+    >>> mc = MotionController(scene)
+    >>> p, R = scene.tooltip_pose("psm_right")
+    >>> mc.move({"psm_right": (p + [0, 0, 0.005], R)}, duration=0.2)
+    """
+
+    def __init__(self, scene: SurgicalScene, control_hz: float = 100.0, rng: np.random.Generator | None = None):
+        self.scene = scene
+        rng = rng if rng is not None else np.random.default_rng(0)
+        self.ik = {arm: IKSolver(scene, arm, rng=rng) for arm in ARMS}
+        self.substeps = max(1, int(round(1.0 / (control_hz * scene.config.timestep))))
+        self.dt = self.substeps * scene.config.timestep
+        self._goal: dict[str, np.ndarray] = {}
+
+    def command(self, arm: str, pos: np.ndarray, rot: np.ndarray | None = None) -> np.ndarray:
+        """Solve IK for one target; the arm's joint targets ramp to it over the next :meth:`tick`.
+
+        Returns the joints. Raises :class:`~sim.ik.UnreachableError` when the pose is out of reach.
+        """
+        q_seed = self._goal.get(arm, self.scene.data.ctrl[self.scene.arms[arm].actuators])
+        q = self.ik[arm].solve_or_raise(pos, None if arm == ECM else rot, q_init=q_seed)
+        if arm == ECM:
+            q[3] = q_seed[3]
+        self.command_joints(arm, q)
+        return q
+
+    def command_joints(self, arm: str, q: np.ndarray) -> None:
+        """Joint targets to ramp to over the next :meth:`tick` (validated against the limits now)."""
+        self._goal[arm] = self.scene.check_joint_targets(arm, q)
+
+    def commanded_pose(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        """Tooltip pose the arm's current joint targets put it at."""
+        return self.ik[arm].forward(self.scene.data.ctrl[self.scene.arms[arm].actuators])
+
+    def tick(self) -> None:
+        """Advance the physics by one control period, ramping joint targets linearly to the goals
+        set since the last tick (a staircase of targets would make the servos jerk)."""
+        sc = self.scene
+        start = {arm: sc.data.ctrl[sc.arms[arm].actuators].copy() for arm in self._goal}
+        for i in range(1, self.substeps + 1):
+            for arm, q in self._goal.items():
+                sc.data.ctrl[sc.arms[arm].actuators] = start[arm] + (q - start[arm]) * (i / self.substeps)
+            mujoco.mj_step(sc.model, sc.data)
+        mujoco.mj_forward(sc.model, sc.data)
+        self._goal.clear()
+
+    def move(self, targets: dict[str, tuple[np.ndarray, np.ndarray | None]], duration: float,
+             on_tick: Callable[[], None] | None = None) -> None:
+        """Move the named arms along minimum-jerk paths to their target poses in `duration` s.
+
+        Arms not named hold still. `on_tick` is called after every control period (to record).
+        """
+        # Start from the commanded pose, not the (slightly lagging) measured one.
+        start = {arm: self.commanded_pose(arm) for arm in targets}
+        n = max(1, int(round(duration / self.dt)))
+        for k in range(1, n + 1):
+            for arm, (p1, R1) in targets.items():
+                p0, R0 = start[arm]
+                p, R = interpolate_pose(p0, R0, p1, R0 if R1 is None else R1, k / n)
+                self.command(arm, p, R)
+            self.tick()
+            if on_tick is not None:
+                on_tick()
+
+    def move_joints(self, targets: dict[str, np.ndarray], duration: float,
+                    on_tick: Callable[[], None] | None = None) -> None:
+        """Move the named arms along minimum-jerk paths in joint space (no straight tooltip line)."""
+        start = {arm: self.scene.data.ctrl[self.scene.arms[arm].actuators].copy() for arm in targets}
+        n = max(1, int(round(duration / self.dt)))
+        for k in range(1, n + 1):
+            a = float(min_jerk(k / n))
+            for arm, q1 in targets.items():
+                self.command_joints(arm, (1 - a) * start[arm] + a * np.asarray(q1, float))
+            self.tick()
+            if on_tick is not None:
+                on_tick()
+
+    def hold(self, duration: float, on_tick: Callable[[], None] | None = None) -> None:
+        """Keep every target as it is for `duration` seconds."""
+        for _ in range(max(1, int(round(duration / self.dt)))):
+            self.tick()
+            if on_tick is not None:
+                on_tick()
+
+
+def grasp_pose(point: np.ndarray, wire_dir: np.ndarray, approach: np.ndarray,
+               grasp_offset: float = 0.0027) -> tuple[np.ndarray, np.ndarray]:
+    """Tooltip pose whose jaws close on a wire at `point` running along `wire_dir`.
+
+    The jaws' hinge axis (tooltip y) is laid along the wire, the tooltip z along `approach`
+    (made orthogonal to the wire), and the jaws' grasp point (`grasp_offset` short of the
+    tooltip, see ``assets/psm``) on `point`.
+    """
+    y = np.asarray(wire_dir, float) / np.linalg.norm(wire_dir)
+    z = np.asarray(approach, float) - np.dot(approach, y) * y
+    z /= np.linalg.norm(z)
+    R = np.stack([np.cross(y, z), y, z], axis=1)
+    return np.asarray(point, float) + grasp_offset * z, R
+
+
+__all__ = ["MotionController", "UnreachableError", "grasp_pose", "interpolate_pose", "min_jerk"]

@@ -1,0 +1,119 @@
+"""Rendering: classes in view, locality of changes, cross-modal consistency, camera model."""
+
+import mujoco
+import numpy as np
+import pytest
+from scipy.ndimage import binary_dilation
+
+from sim.ik import IKSolver
+from sim.motion import MotionController, grasp_pose
+from sim.render import MASK_CLASSES, Renderer
+from sim.scene import PSMS, SurgicalScene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return SurgicalScene()
+
+
+def random_workspace_pose(scene, arm, rng):
+    """Joints of a reachable tooltip pose in view above the tissue, pointing away from its port."""
+    ik = IKSolver(scene, arm, restarts=2)
+    while True:
+        p = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.025), rng.uniform(0.003, 0.03)])
+        approach = p - scene.arms[arm].base_pos + rng.normal(0, 0.03, 3)
+        wire = np.cross(approach, rng.normal(size=3))
+        pose = grasp_pose(p, wire, approach, grasp_offset=0.0)
+        res = ik.solve(*pose)
+        if res.success:
+            return res.q
+
+
+def test_default_view_shows_all_six_classes(scene):
+    with Renderer(scene, 256, 256) as r:
+        mask = r.render()["mask"]
+    assert set(np.unique(mask)) == set(MASK_CLASSES)
+
+
+def test_modalities_and_dtypes(scene):
+    with Renderer(scene, 64, 48, modalities=("mask", "depth")) as r:
+        f = r.render()
+    assert set(f) == {"mask", "depth"}
+    assert f["mask"].shape == (48, 64) and f["mask"].dtype == np.uint8
+    assert f["depth"].dtype == np.float32 and np.all(f["depth"] > 0)
+    with pytest.raises(ValueError, match="unknown modalities"):
+        Renderer(scene, 64, 64, modalities=("rgb", "normals"))
+    with pytest.raises(ValueError, match="max_render_size"):
+        Renderer(scene, 4096, 64)
+
+
+def test_moving_one_instrument_changes_pixels_only_where_it_is(scene):
+    """Set only psm_right's joints (no physics step), re-render: every changed RGB or mask pixel
+    lies on psm_right in one of the two images (1 px margin for anti-aliased edges)."""
+    data0 = mujoco.MjData(scene.model)
+    data0.qpos[:], data0.qvel[:] = scene.data.qpos, scene.data.qvel
+    with Renderer(scene, 128, 128) as r:
+        before = r.render()
+        a = scene.arms["psm_right"]
+        scene.data.qpos[a.qpos_adr] += np.array([0.05, -0.04, 0.01, 0.5, 0.3, -0.2])
+        mujoco.mj_forward(scene.model, scene.data)
+        after = r.render()
+        scene.data.qpos[:] = data0.qpos
+        mujoco.mj_forward(scene.model, scene.data)
+    right = (before["mask"] == 3) | (after["mask"] == 3)
+    allowed = binary_dilation(right, iterations=1)
+    rgb_changed = np.any(before["rgb"] != after["rgb"], axis=-1)
+    mask_changed = before["mask"] != after["mask"]
+    assert rgb_changed.sum() > 50 and mask_changed.sum() > 50
+    assert not np.any(rgb_changed & ~allowed)
+    assert not np.any(mask_changed & ~right)
+
+
+def test_tooltips_project_onto_their_own_instrument():
+    """DESIGN: (u, v) = (K (T [p, 1])[:3]) / z lands within 3 px of the instrument's own class
+    whenever the tooltip is in view and not hidden behind something else."""
+    scene = SurgicalScene()
+    mc = MotionController(scene)
+    rng = np.random.default_rng(11)
+    checked = 0
+    with Renderer(scene, 128, 128) as r:
+        for _ in range(12):
+            targets = {arm: random_workspace_pose(scene, arm, rng) for arm in PSMS}
+            mc.move_joints(targets, duration=0.3)
+            f = r.render()
+            K, T = r.camera_K(), r.camera_T_world()
+            for cls, arm in ((2, "psm_left"), (3, "psm_right")):
+                p, _ = scene.tooltip_pose(arm)
+                pc = T[:3, :3] @ p + T[:3, 3]
+                u, v = (K @ pc)[:2] / pc[2]
+                iu, iv = int(round(u)), int(round(v))
+                if not (0 <= iu < 128 and 0 <= iv < 128 and pc[2] > 0):
+                    continue
+                win = (slice(max(iv - 3, 0), iv + 4), slice(max(iu - 3, 0), iu + 4))
+                occluded = f["depth"][iv, iu] < pc[2] - 0.003 and f["mask"][iv, iu] not in (cls, 1)
+                if occluded:
+                    continue
+                checked += 1
+                assert np.any(f["mask"][win] == cls), f"{arm} tooltip at ({u:.1f}, {v:.1f}) not on its mask"
+                # and the depth there agrees with the tooltip's distance along the optical axis
+                d = f["depth"][win][f["mask"][win] == cls]
+                assert np.min(np.abs(d - pc[2])) < 0.004
+    assert checked >= 16
+
+
+def test_intrinsics_match_mujoco_projection(scene):
+    """The recorded pose and intrinsics agree with MuJoCo's own camera: the optical axis hits the
+    image centre and the field of view spans the image height."""
+    with Renderer(scene, 96, 64) as r:
+        K, T = r.camera_K(), r.camera_T_world()
+        cam = scene.camera_id
+        ahead = scene.data.cam_xpos[cam] - 0.05 * scene.data.cam_xmat[cam].reshape(3, 3)[:, 2]
+        uv, z = r.project(ahead[None])
+        np.testing.assert_allclose(uv[0], [(96 - 1) / 2, (64 - 1) / 2], atol=1e-9)
+        np.testing.assert_allclose(z, [0.05])
+        half = np.tan(np.deg2rad(scene.model.cam_fovy[cam]) / 2)
+        up_edge = ahead + 0.05 * half * scene.data.cam_xmat[cam].reshape(3, 3)[:, 1]
+        uv, _ = r.project(up_edge[None])
+        assert uv[0, 1] == pytest.approx(-0.5, abs=1e-9)  # top edge of the top pixel row
+        R = T[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
