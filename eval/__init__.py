@@ -1,0 +1,1 @@
+"""Evaluation: metrics, protocols, robustness sweeps, representation analysis and reports."""
