@@ -1,0 +1,124 @@
+"""StiseNet hyper-parameters: one dataclass holding the paper's defaults.
+
+Defaults follow Qin et al. (Sec. II-E) and DESIGN.md: 10 Hz, T_obs = 20, 256x256 RGB + mask
+input, n_vis = n_kin = 40, n_evt = 4, dropout psi 0.4, a 1:5 P1:P2 schedule. The paper does not
+give the sizes of e1/e2, M, D, the visual trunk, the loss weights or the learning rate; the
+defaults here for those are ours (see the field comments).
+"""
+
+from dataclasses import asdict, dataclass, fields
+
+MODALITIES = ("vis", "kin", "evt")
+VARIANTS = ("stisenet", "no", "na")  # full model / nuisance only (no D) / non-adversarial (no P2)
+
+
+@dataclass
+class StiseNetConfig:
+    """Every hyper-parameter of a StiseNet model and of its scheduled adversarial training.
+
+    Invalid values raise a one-line ``ValueError`` naming the field and the fix. ``modalities``
+    accepts a comma-separated string (``"vis,kin"``) and is stored as a tuple in canonical order
+    ``("vis", "kin", "evt")``, which is also the order of the blocks in H.
+    """
+
+    # data
+    fps: float = 10.0  # all streams resampled to this rate before windowing
+    t_obs: int = 20  # observation window (frames): training window and input-attention span
+    image_size: int = 256  # frames are resized to image_size x image_size
+    in_channels: int = 4  # RGB + mask (3 = RGB only, an ablation)
+    kin_dim: int = 38  # K: kinematics columns (DESIGN.md: 2 PSM blocks of 19)
+    evt_dim: int = 2  # E: event columns (camera_follow, clutch)
+    n_classes: int = 11  # surgical states (HERNIA-20 S1-S11)
+    n_techniques: int = 4  # technique clusters l (paper: k = 4 for HERNIA-20)
+    modalities: tuple[str, ...] = MODALITIES
+    causal: bool = True  # forward-only recurrences; False = bidirectional
+    variant: str = "stisenet"
+    # feature extractors (per direction; a bidirectional block is twice as wide)
+    n_vis: int = 40
+    n_kin: int = 40
+    n_evt: int = 4
+    vis_width: int = 16  # channels of the first U-Net-style level (ours; must match the UNet to init from)
+    vis_depth: int = 4  # U-Net-style levels (ours)
+    # encoder E, estimator M, discriminator D (sizes are ours)
+    e1_dim: int = 64
+    e2_dim: int = 64
+    m_hidden: int = 64
+    d_hidden: int = 64
+    psi: float = 0.4  # dropout on e1 into R (paper: 0.1 for highly uniform data)
+    # objective (Eq. 4 and 9; the paper gives no values) and schedule
+    alpha: float = 1.0  # L_M
+    beta: float = 1.0  # L_R
+    gamma: float = 1.0  # L_f (both disentanglers)
+    delta: float = 1.0  # L_D
+    p1_steps: int = 1  # P1 updates per cycle ...
+    p2_steps: int = 5  # ... followed by this many P2 updates
+    lr: float = 1e-3  # Adam, both sides
+    grad_clip: float = 1.0  # max grad norm per update; 0 disables
+
+    def __post_init__(self):
+        if isinstance(self.modalities, str):
+            self.modalities = tuple(m.strip() for m in self.modalities.split(",") if m.strip())
+        self.modalities = tuple(self.modalities)
+        unknown = [m for m in self.modalities if m not in MODALITIES]
+        if unknown or not self.modalities or len(set(self.modalities)) != len(self.modalities):
+            _fail("modalities", f"is {self.modalities!r}", f"use a non-empty, duplicate-free subset of {MODALITIES}")
+        self.modalities = tuple(m for m in MODALITIES if m in self.modalities)
+        for name in ("t_obs", "image_size", "kin_dim", "evt_dim", "n_classes", "n_techniques", "n_vis",
+                     "n_kin", "n_evt", "vis_width", "vis_depth", "e1_dim", "e2_dim", "m_hidden",
+                     "d_hidden", "p1_steps", "p2_steps"):
+            value = getattr(self, name)
+            if not (_is_number(value) and isinstance(value, int) and value >= 1):
+                _fail(name, f"is {value!r}", "use a positive integer")
+        if self.in_channels not in (3, 4):
+            _fail("in_channels", f"is {self.in_channels!r}", "use 4 (RGB + mask) or 3 (RGB only)")
+        if self.variant not in VARIANTS:
+            _fail("variant", f"is {self.variant!r}", f"use one of {VARIANTS}")
+        if not isinstance(self.causal, bool):
+            _fail("causal", f"is {self.causal!r}", "use True (forward-only) or False (bidirectional)")
+        if self.variant == "stisenet" and self.n_techniques < 2:
+            _fail("n_techniques", "is 1 with variant 'stisenet'", "use >= 2 technique clusters or variant 'no'")
+        if self.image_size % 2 ** (self.vis_depth - 1):
+            side = 2 ** (self.vis_depth - 1)
+            _fail("image_size", f"({self.image_size}) is not divisible by 2**(vis_depth-1) = {side}",
+                  "pick a multiple of it or a smaller vis_depth")
+        if not (_is_number(self.psi) and 0.0 <= self.psi < 1.0):
+            _fail("psi", f"is {self.psi!r}", "use a dropout rate in [0, 1)")
+        for name in ("fps", "alpha", "lr"):
+            if not (_is_number(getattr(self, name)) and getattr(self, name) > 0):
+                _fail(name, f"is {getattr(self, name)!r}", "use a positive number")
+        for name in ("beta", "gamma", "delta", "grad_clip"):
+            if not (_is_number(getattr(self, name)) and getattr(self, name) >= 0):
+                _fail(name, f"is {getattr(self, name)!r}", "use a number >= 0")
+
+    @property
+    def n_directions(self) -> int:
+        """1 for a causal model, 2 for a bidirectional one."""
+        return 1 if self.causal else 2
+
+    @property
+    def h_dim(self) -> int:
+        """Width of H, the concatenated per-frame features of the configured modalities."""
+        widths = {"vis": self.n_vis, "kin": self.n_kin, "evt": self.n_evt}
+        return self.n_directions * sum(widths[m] for m in self.modalities)
+
+    def to_dict(self) -> dict:
+        """Return a JSON-serialisable dict of every field."""
+        return {**asdict(self), "modalities": list(self.modalities)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StiseNetConfig":
+        """Build a config from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ValueError(f"StiseNetConfig got unknown field(s) {unknown}; "
+                             f"remove them (known fields: {', '.join(known)})")
+        return cls(**d)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _fail(field: str, problem: str, fix: str):
+    raise ValueError(f"StiseNetConfig.{field} {problem}; {fix}")

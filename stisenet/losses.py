@@ -1,0 +1,96 @@
+"""StiseNet's losses (paper Eq. 4-10) with Unified Adversarial Invariance's random-target scheme.
+
+The paper's objective is min_P1 max_P2 L with
+L = alpha L_M(s, M(e1)) + beta L_R(H, R(psi(e1), e2)) + gamma (L_f(e2, f1(e1)) + L_f(e1, f2(e2))) + delta L_D(l, D(e1)),
+L_M, L_D cross-entropy, L_R, L_f mean squared error. Following Jaiswal et al. (UAI), the max is
+not taken by gradient ascent: each side minimises its own loss.
+
+- P2 = {f1, f2, D} learns the true targets on detached codes:
+  ``loss_p2 = gamma (loss_f1 + loss_f2) + delta loss_d``.
+- P1 = {extractors, E, M, R} makes the adversaries' outputs uninformative: f1(e1) and f2(e2) are
+  pulled towards random vectors drawn uniformly in [-1, 1] (the range of the tanh codes), fresh
+  each call, and D(e1) towards the uniform distribution over techniques:
+  ``loss_p1 = alpha loss_m + beta loss_r + gamma (adv_f1 + adv_f2) + delta adv_d``.
+
+The reconstruction target H is detached: H is itself learned, and letting L_R pull on its target
+would reward extractors that make H trivial to rebuild instead of informative.
+"""
+
+import torch
+import torch.nn.functional as F
+
+from stisenet.config import StiseNetConfig
+
+
+def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy over the frames whose target is not -1 (0 when there are none).
+
+    Parameters
+    ----------
+    logits : torch.Tensor
+        (B, T, C) class logits.
+    target : torch.Tensor
+        (B, T) integer class ids, -1 where unlabeled.
+    """
+    flat_logits, flat_target = logits.flatten(0, 1), target.flatten().long()  # (B*T, C), (B*T,)
+    total = F.cross_entropy(flat_logits, flat_target, ignore_index=-1, reduction="sum")
+    return total / (target != -1).sum().clamp(min=1)
+
+
+def uniform_cross_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy between softmax(logits) over the last axis and the uniform distribution."""
+    return -logits.log_softmax(dim=-1).mean()
+
+
+def random_code(like: torch.Tensor) -> torch.Tensor:
+    """A random target for a tanh code: uniform in [-1, 1], same shape as ``like``."""
+    return torch.rand_like(like) * 2 - 1
+
+
+def stisenet_losses(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], config: StiseNetConfig
+) -> dict[str, torch.Tensor]:
+    """Every loss term of one batch, and the two sides' objectives.
+
+    Parameters
+    ----------
+    out : dict of str to torch.Tensor
+        ``StiseNet.forward`` output.
+    batch : dict of str to torch.Tensor
+        Needs ``"state"`` (B, T) int, -1 where unlabeled, and for variant "stisenet"
+        ``"technique"`` (B,) int technique cluster l, -1 where unknown.
+    config : StiseNetConfig
+        Loss weights and variant.
+
+    Returns
+    -------
+    dict of str to torch.Tensor
+        Scalars ``loss_m`` and ``loss_p1``; unless variant "na" also ``loss_r``, ``loss_f1``,
+        ``loss_f2``, ``adv_f1``, ``adv_f2``, ``loss_p2``; for "stisenet" also ``loss_d``, ``adv_d``.
+        ``loss_p1`` is P1's objective, ``loss_p2`` P2's.
+    """
+    terms = {"loss_m": masked_cross_entropy(out["logits"], batch["state"])}
+    if config.variant == "na":
+        terms["loss_p1"] = config.alpha * terms["loss_m"]
+        return terms
+    e1, e2 = out["e1"], out["e2"]
+    terms["loss_r"] = F.mse_loss(out["recon"], out["H"].detach())
+    terms["loss_f1"] = F.mse_loss(out["f1"], e2.detach())
+    terms["loss_f2"] = F.mse_loss(out["f2"], e1.detach())
+    terms["adv_f1"] = F.mse_loss(out["f1"], random_code(e2))
+    terms["adv_f2"] = F.mse_loss(out["f2"], random_code(e1))
+    loss_p1 = (config.alpha * terms["loss_m"] + config.beta * terms["loss_r"]
+               + config.gamma * (terms["adv_f1"] + terms["adv_f2"]))
+    loss_p2 = config.gamma * (terms["loss_f1"] + terms["loss_f2"])
+    if config.variant == "stisenet":
+        if "technique" not in batch:
+            raise ValueError("variant 'stisenet' needs batch['technique'], (B,) technique cluster ids (-1 unknown); "
+                             "add it or use variant 'no'")
+        d_logits = out["d_logits"]  # (B, T, n_techniques)
+        technique = batch["technique"].long().view(-1, 1).expand(d_logits.shape[:2])  # (B,) -> (B, T)
+        terms["loss_d"] = masked_cross_entropy(d_logits, technique)
+        terms["adv_d"] = uniform_cross_entropy(d_logits)
+        loss_p1 = loss_p1 + config.delta * terms["adv_d"]
+        loss_p2 = loss_p2 + config.delta * terms["loss_d"]
+    terms["loss_p1"], terms["loss_p2"] = loss_p1, loss_p2
+    return terms

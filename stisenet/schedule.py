@@ -1,0 +1,85 @@
+"""The scheduled adversarial optimizer (paper Sec. II-E): each batch trains P1 or P2, never both.
+
+Cycle of ``p1_steps + p2_steps`` batches: first ``p1_steps`` P1 updates, then ``p2_steps`` P2
+updates (paper: 1:5). A P1 update back-propagates into P1's parameters only (P2's weights act as
+constants); a P2 update runs P1 without a graph and trains f1, f2, D on the detached codes. With
+variant "na" there is no P2 and every batch is a P1 update. A frozen UNet belongs to neither group.
+"""
+
+import torch
+
+from stisenet.losses import stisenet_losses
+from stisenet.model import StiseNet
+
+
+class ScheduledAdversarialOptimizer:
+    """Two Adam optimizers over StiseNet's disjoint parameter groups P1 and P2, scheduled per batch.
+
+    Parameters
+    ----------
+    model : StiseNet
+        The model; its config gives the schedule, learning rate, gradient clipping and loss weights.
+    """
+
+    def __init__(self, model: StiseNet):
+        self.model = model
+        self.config = model.config
+        self.p1_params = model.p1_parameters()
+        self.p2_params = model.p2_parameters()
+        self.opt_p1 = torch.optim.Adam(self.p1_params, lr=self.config.lr)
+        self.opt_p2 = torch.optim.Adam(self.p2_params, lr=self.config.lr) if self.p2_params else None
+        self.n_steps = 0
+
+    def next_phase(self) -> str:
+        """``"p1"`` or ``"p2"``: the side the next ``step`` will update."""
+        cycle = self.config.p1_steps + self.config.p2_steps
+        return "p1" if self.opt_p2 is None or self.n_steps % cycle < self.config.p1_steps else "p2"
+
+    def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float | str | int]:
+        """Update one side on one batch (the model is put in training mode).
+
+        Parameters
+        ----------
+        batch : dict of str to torch.Tensor
+            Model inputs plus ``"state"`` and, for variant "stisenet", ``"technique"``
+            (see ``stisenet_losses``), on the model's device.
+
+        Returns
+        -------
+        dict
+            ``"phase"`` (``"p1"`` / ``"p2"``), ``"step"`` (index of this update) and every loss
+            term of ``stisenet_losses`` as a float, whichever side ran.
+        """
+        phase = self.next_phase()
+        self.model.train()
+        self.model.zero_grad(set_to_none=True)
+        if phase == "p1":
+            terms = stisenet_losses(self.model(batch), batch, self.config)
+            terms["loss_p1"].backward(inputs=self.p1_params)
+            params, optimizer = self.p1_params, self.opt_p1
+        else:
+            with torch.no_grad():
+                out = self.model(batch)
+            out |= self.model.adversaries(out["e1"], out["e2"])  # P2 outputs with a graph over P2 only
+            terms = stisenet_losses(out, batch, self.config)
+            terms["loss_p2"].backward()
+            params, optimizer = self.p2_params, self.opt_p2
+        if self.config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
+        optimizer.step()
+        values = torch.stack([t.detach() for t in terms.values()]).tolist()  # one device sync
+        report = {"phase": phase, "step": self.n_steps, **dict(zip(terms, values))}
+        self.n_steps += 1
+        return report
+
+    def state_dict(self) -> dict:
+        """Step count and both optimizers' states, for checkpoints."""
+        return {"n_steps": self.n_steps, "p1": self.opt_p1.state_dict(),
+                "p2": self.opt_p2.state_dict() if self.opt_p2 is not None else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore ``state_dict`` output (the schedule resumes where it stopped)."""
+        self.n_steps = state["n_steps"]
+        self.opt_p1.load_state_dict(state["p1"])
+        if self.opt_p2 is not None:
+            self.opt_p2.load_state_dict(state["p2"])

@@ -1,0 +1,291 @@
+"""StiseNet model, losses and scheduled adversarial optimizer, on tiny synthetic tensors."""
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stisenet.config import MODALITIES, StiseNetConfig
+from stisenet.losses import masked_cross_entropy
+from stisenet.model import StiseNet
+from stisenet.schedule import ScheduledAdversarialOptimizer
+from stisenet.unet import UNet, mask_to_channel, to_paper_classes
+
+torch.set_num_threads(1)
+
+B, T, K, E, S = 2, 8, 6, 2, 32
+TERMS = {
+    "stisenet": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_d", "adv_d", "loss_p1", "loss_p2"},
+    "no": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_p1", "loss_p2"},
+    "na": {"loss_m", "loss_p1"},
+}
+
+
+def tiny(**overrides) -> StiseNetConfig:
+    sizes = dict(image_size=S, vis_width=4, vis_depth=2, t_obs=4, kin_dim=K, evt_dim=E, n_vis=6, n_kin=6, n_evt=4,
+                 e1_dim=8, e2_dim=8, m_hidden=8, d_hidden=8, n_classes=3, n_techniques=2)
+    return StiseNetConfig(**(sizes | overrides))
+
+
+def make_batch(seed: int = 0, vis_channels: int = 4) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    state = torch.randint(0, 3, (B, T), generator=g)
+    state[:, 0] = -1  # an unlabeled frame
+    return {
+        "vis": torch.rand(B, T, vis_channels, S, S, generator=g),
+        "kin": torch.randn(B, T, K, generator=g),
+        "evt": torch.randint(0, 2, (B, T, E), generator=g).float(),
+        "state": state,
+        "technique": torch.tensor([0, 1]),
+    }
+
+
+def perturbed_after(batch: dict, modality: str, t: int) -> dict:
+    changed = dict(batch)
+    x = batch[modality].clone()
+    x[:, t + 1:] = torch.rand_like(x[:, t + 1:]) * 3 - 1
+    changed[modality] = x
+    return changed
+
+
+def logits(model: StiseNet, batch: dict) -> torch.Tensor:
+    with torch.no_grad():
+        return model(batch)["logits"]
+
+
+def param_ids(params) -> set[int]:
+    return {id(p) for p in params}
+
+
+# (1) causality ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("modality", MODALITIES)
+@pytest.mark.parametrize("causal", [True, False])
+def test_logits_at_t_see_the_future_only_when_non_causal(modality, causal):
+    torch.manual_seed(0)
+    model = StiseNet(tiny(causal=causal))
+    batch, t = make_batch(), 4
+    changed = perturbed_after(batch, modality, t)
+    for train_mode in (True, False):  # GroupNorm, no batch statistics: causal in both modes
+        model.train(train_mode)
+        before, after = logits(model, batch), logits(model, changed)
+        assert not torch.allclose(before[:, t + 1:], after[:, t + 1:], atol=1e-6, rtol=0)
+        same_past = torch.allclose(before[:, :t + 1], after[:, :t + 1], atol=1e-6, rtol=0)
+        assert same_past == causal
+
+
+def test_causal_with_attached_unet():
+    torch.manual_seed(0)
+    model = StiseNet(tiny(), UNet(width=4, depth=2)).eval()
+    batch, t = make_batch(vis_channels=3), 3
+    before, after = logits(model, batch), logits(model, perturbed_after(batch, "vis", t))
+    assert torch.allclose(before[:, :t + 1], after[:, :t + 1], atol=1e-6, rtol=0)
+
+
+# (2) schedule ----------------------------------------------------------------------------------
+
+def test_schedule_updates_one_side_per_batch():
+    torch.manual_seed(0)
+    model = StiseNet(tiny())
+    opt = ScheduledAdversarialOptimizer(model)
+    names = {id(p): n for n, p in model.named_parameters()}
+    p1 = {names[id(p)] for p in model.p1_parameters()}
+    p2 = {names[id(p)] for p in model.p2_parameters()}
+    assert p1.isdisjoint(p2) and p1 | p2 == set(names.values())
+    batch, phases = make_batch(), []
+    for i in range(12):
+        before = {n: p.detach().clone() for n, p in model.named_parameters()}
+        report = opt.step(batch)
+        moved = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+        phases.append(report["phase"])
+        assert report["step"] == i
+        assert moved and moved <= (p1 if report["phase"] == "p1" else p2)
+        assert set(report) == {"phase", "step"} | TERMS["stisenet"]
+        assert all(math.isfinite(report[k]) for k in TERMS["stisenet"])
+    assert phases == (["p1"] + ["p2"] * 5) * 2
+    assert phases.count("p1") == 2 and phases.count("p2") == 10
+
+    resumed = ScheduledAdversarialOptimizer(model)
+    resumed.load_state_dict(opt.state_dict())
+    assert resumed.n_steps == 12 and resumed.next_phase() == "p1"
+    assert resumed.opt_p2.state_dict()["state"] and resumed.opt_p1.state_dict()["state"]
+
+
+def test_schedule_ratio_is_configurable():
+    opt = ScheduledAdversarialOptimizer(StiseNet(tiny(p1_steps=2, p2_steps=3, modalities="kin")))
+    phases = []
+    for opt.n_steps in range(10):
+        phases.append(opt.next_phase())
+    assert phases == ["p1", "p1", "p2", "p2", "p2"] * 2
+
+
+# (3) gradients and the frozen UNet --------------------------------------------------------------
+
+def test_gradients_reach_every_p1_module_and_never_the_frozen_unet():
+    torch.manual_seed(0)
+    unet = UNet(width=4, depth=2)
+    model = StiseNet(tiny(), unet)
+    trunk = model.extractors["vis"].trunk
+    mask_filters = trunk.blocks[0][0].weight[:, 3].clone()
+    model.extractors["vis"].init_from_unet(unet)
+    for (name, w_unet), w_trunk in zip(unet.encoder.state_dict().items(), trunk.state_dict().values()):
+        assert torch.equal(w_trunk[:, :3], w_unet) if name == "blocks.0.0.weight" else torch.equal(w_trunk, w_unet)
+    assert torch.equal(trunk.blocks[0][0].weight[:, 3], mask_filters)  # mask channel keeps its own init
+
+    unet_ids = param_ids(unet.parameters())
+    assert unet_ids.isdisjoint(param_ids(model.p1_parameters()) | param_ids(model.p2_parameters()))
+    unet_state = {k: v.clone() for k, v in unet.state_dict().items()}
+    opt = ScheduledAdversarialOptimizer(model)
+    batch = make_batch(vis_channels=3)
+
+    assert opt.step(batch)["phase"] == "p1"
+    assert set(model.p1_modules()) == {"extractors.vis", "extractors.kin", "extractors.evt", "E", "M", "R"}
+    for module_name, module in model.p1_modules().items():
+        for name, p in module.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient in {module_name}.{name}"
+    assert all(p.grad is None for p in model.p2_parameters())
+
+    assert opt.step(make_batch(1, vis_channels=4))["phase"] == "p2"  # channel 3 replaced by the UNet's mask
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.p2_parameters())
+    assert all(p.grad is None for p in model.p1_parameters())
+
+    for _ in range(4):
+        opt.step(batch)
+    model.train()
+    assert not unet.training and not any(p.requires_grad for p in unet.parameters())
+    assert all(p.grad is None for p in unet.parameters())
+    assert all(torch.equal(v, unet_state[k]) for k, v in unet.state_dict().items())
+
+
+# (4) variants and modalities ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("variant, p2_modules, out_keys", [
+    ("stisenet", {"f1", "f2", "D"}, {"H", "e1", "e2", "logits", "recon", "f1", "f2", "d_logits"}),
+    ("no", {"f1", "f2"}, {"H", "e1", "e2", "logits", "recon", "f1", "f2"}),
+    ("na", set(), {"H", "logits"}),
+])
+def test_variants_build_and_train(variant, p2_modules, out_keys):
+    torch.manual_seed(0)
+    cfg = tiny(variant=variant)
+    model = StiseNet(cfg)
+    assert set(model.p2_modules()) == p2_modules
+    assert (model.D is None) == (variant != "stisenet")
+    assert (model.E is None) == (model.R is None) == (model.f1 is None) == (variant == "na")
+    assert model.M.lstm.input_size == (cfg.h_dim if variant == "na" else cfg.e1_dim)
+    batch = make_batch()
+    if variant != "stisenet":
+        del batch["technique"]  # only D needs it
+    out = model(batch)
+    assert set(out) == out_keys and out["logits"].shape == (B, T, cfg.n_classes)
+    opt = ScheduledAdversarialOptimizer(model)
+    reports = [opt.step(batch) for _ in range(6)]
+    assert [r["phase"] for r in reports] == (["p1"] * 6 if variant == "na" else ["p1"] + ["p2"] * 5)
+    assert all(set(r) == {"phase", "step"} | TERMS[variant] for r in reports)
+    assert all(math.isfinite(r[k]) for r in reports for k in TERMS[variant])
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_every_modality_subset(causal):
+    batch = make_batch()
+    for n in range(1, 4):
+        for modalities in itertools.combinations(MODALITIES, n):
+            cfg = tiny(modalities=modalities, causal=causal)
+            out = StiseNet(cfg)({m: batch[m] for m in modalities})
+            assert out["H"].shape == (B, T, cfg.h_dim) and out["logits"].shape == (B, T, cfg.n_classes)
+
+
+# (5) validation ----------------------------------------------------------------------------------
+
+def test_defaults_are_the_papers():
+    cfg = StiseNetConfig()
+    assert (cfg.fps, cfg.t_obs, cfg.image_size, cfg.in_channels) == (10, 20, 256, 4)
+    assert (cfg.n_vis, cfg.n_kin, cfg.n_evt, cfg.psi, cfg.p1_steps, cfg.p2_steps) == (40, 40, 4, 0.4, 1, 5)
+    assert cfg.variant == "stisenet" and cfg.causal and cfg.modalities == MODALITIES
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"variant": "adversarial"}, "variant"),
+    ({"modalities": ("vis", "depth")}, "modalities"),
+    ({"modalities": ()}, "modalities"),
+    ({"psi": 1.0}, "psi"),
+    ({"n_kin": 0}, "n_kin"),
+    ({"t_obs": 2.5}, "t_obs"),
+    ({"causal": "yes"}, "causal"),
+    ({"in_channels": 5}, "in_channels"),
+    ({"image_size": 250}, "image_size"),
+    ({"n_techniques": 1}, "n_techniques"),
+    ({"gamma": -1.0}, "gamma"),
+    ({"lr": "fast"}, "lr"),
+    ({"psi": None}, "psi"),
+])
+def test_config_errors_name_the_field(overrides, field):
+    with pytest.raises(ValueError, match=rf"^StiseNetConfig\.{field} .*; ") as err:
+        StiseNetConfig(**overrides)
+    assert "\n" not in str(err.value)
+
+
+def test_config_round_trips_through_json():
+    cfg = tiny(modalities="kin, vis", causal=False, variant="no")
+    assert cfg.modalities == ("vis", "kin")  # canonical order
+    assert StiseNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match="unknown field.*'n_layer'"):
+        StiseNetConfig.from_dict(cfg.to_dict() | {"n_layer": 3})
+
+
+def test_bad_inputs_are_clear_errors():
+    model = StiseNet(tiny())
+    batch = make_batch()
+    with pytest.raises(ValueError, match=r"batch lacks \['evt'\]"):
+        model({"vis": batch["vis"], "kin": batch["kin"]})
+    with pytest.raises(ValueError, match=r"batch\['kin'\] has shape \(2, 8, 5\), expected \(B, T, 6\)"):
+        model(batch | {"kin": batch["kin"][..., :5]})
+    with pytest.raises(ValueError, match="technique"):
+        ScheduledAdversarialOptimizer(model).step({k: v for k, v in batch.items() if k != "technique"})
+    with pytest.raises(ValueError, match="in_channels=4"):
+        StiseNet(tiny(in_channels=3), UNet(width=4, depth=2))
+
+
+def test_unlabeled_frames_are_ignored():
+    logits, state = torch.randn(B, T, 3), torch.randint(0, 3, (B, T))
+    state[0, :5] = -1
+    keep = state != -1
+    expected = torch.nn.functional.cross_entropy(logits[keep], state[keep])
+    assert torch.allclose(masked_cross_entropy(logits, state), expected)
+    assert masked_cross_entropy(logits, torch.full((B, T), -1)) == 0
+
+
+# UNet and masks ----------------------------------------------------------------------------------
+
+def test_mask_helpers_map_sim_ids_to_paper_classes():
+    ids = np.arange(6, dtype=np.uint8).reshape(2, 3)
+    expected = np.array([[0, 1, 2], [2, 2, 2]], dtype=np.uint8)
+    np.testing.assert_array_equal(to_paper_classes(ids), expected)
+    assert torch.equal(to_paper_classes(torch.from_numpy(ids)), torch.from_numpy(expected))
+    np.testing.assert_array_equal(mask_to_channel(expected), expected.astype(np.float32) / 2)
+    assert mask_to_channel(expected).dtype == np.float32
+    with pytest.raises(ValueError, match="mask ids"):
+        to_paper_classes(np.array([6]))
+
+
+def test_unet_segments_and_freezes():
+    unet = UNet(width=4, depth=3)
+    assert unet(torch.rand(2, 3, S, S)).shape == (2, 3, S, S)
+    assert unet.predict(torch.rand(2, 3, S, S)).shape == (2, S, S)
+    unet.freeze().train()
+    assert not unet.training and not any(p.requires_grad for p in unet.parameters())
+
+
+# (6) sanity: a tiny model overfits a tiny batch ---------------------------------------------------
+
+def test_tiny_model_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    model = StiseNet(tiny(modalities=("kin", "evt"), p2_steps=1, lr=1e-2))
+    opt = ScheduledAdversarialOptimizer(model)
+    batch = make_batch()
+    batch["state"] = batch["kin"][..., :3].argmax(-1)  # the state is readable from the kinematics
+    reports = [opt.step(batch) for _ in range(200)]
+    loss_m = [r["loss_m"] for r in reports if r["phase"] == "p1"]
+    assert loss_m[-1] < 0.25 * loss_m[0], loss_m
