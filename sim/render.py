@@ -28,6 +28,8 @@ from sim.scene import PSMS, SurgicalScene  # noqa: E402
 MASK_CLASSES = {0: "background", 1: "tissue", 2: "psm_left", 3: "psm_right", 4: "needle", 5: "thread"}
 MODALITIES = ("rgb", "mask", "depth")
 
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: comparing arrays with the enum is elementwise Python
+
 # MuJoCo camera axes (x right, y up, looking along -z) -> OpenCV axes (x right, y down, z forward).
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
@@ -141,8 +143,9 @@ class Renderer:
             gl.enable_segmentation_rendering()
             seg = gl.render()
             gl.disable_segmentation_rendering()
-            ids = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0] + 1, 0)
-            out["mask"] = self._lut[ids]
+            ids = seg[..., 0] + 1
+            ids[seg[..., 1] != _GEOM] = 0
+            out["mask"] = self._lut.take(ids)
         if "depth" in self.modalities:
             gl.enable_depth_rendering()
             out["depth"] = gl.render().astype(np.float32, copy=False)
