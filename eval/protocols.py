@@ -1,0 +1,343 @@
+"""Evaluation protocols: train/test splits of a list of trials, decided by their metadata.
+
+Every generator takes a sequence of :class:`~stisenet.trial.Trial` (anything
+with ``id`` and ``meta`` will do) and returns a list of :class:`Split`. Ids
+appear in the order of the input trials on both sides of a split.
+
+* :func:`leave_one_surgeon_out` — one split per surgeon (``meta["surgeon"]``),
+  that surgeon's trials held out (JIGSAWS' LOUO protocol, for any source).
+* :func:`k_fold` — k folds over trials, shuffled from an explicit seed.
+* :func:`held_out_technique` — one split per technique (``meta["technique"]``).
+* :func:`held_out_nuisance` — train where a nuisance value lies in a closed
+  range, test outside it (or the other way round).
+
+Guarantees: a split's train and test ids are disjoint (:class:`Split` checks),
+so no trial of a held-out surgeon or technique is ever trained on, and every
+trial lands on one side or the other. Impossible requests (a single surgeon, k
+above the number of trials, a missing or unknown key, an empty side) raise
+``ValueError`` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections import Counter
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from stisenet.trial import Trial
+
+__all__ = [
+    "Split",
+    "held_out_nuisance",
+    "held_out_technique",
+    "k_fold",
+    "leave_one_surgeon_out",
+    "nuisance_value",
+]
+
+
+@dataclass(frozen=True)
+class Split:
+    """One train/test split, by trial id.
+
+    Parameters
+    ----------
+    name : str
+        What is held out, e.g. ``"surgeon=B"`` or ``"fold=2/5"``.
+    train_ids, test_ids : tuple of str
+        Ids of the training and test trials (sequences are stored as tuples).
+
+    Raises
+    ------
+    ValueError
+        If an id repeats within a side or appears on both sides.
+
+    Examples
+    --------
+    >>> Split("surgeon=B", ["C1", "D1"], ["B1"])
+    Split(name='surgeon=B', train_ids=('C1', 'D1'), test_ids=('B1',))
+    """
+
+    name: str
+    train_ids: tuple[str, ...]
+    test_ids: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "train_ids", tuple(self.train_ids))
+        object.__setattr__(self, "test_ids", tuple(self.test_ids))
+        for side in ("train_ids", "test_ids"):
+            repeated = _repeated(getattr(self, side))
+            if repeated:
+                raise ValueError(f"split {self.name!r}: {side} repeat {repeated}")
+        both = sorted(set(self.train_ids) & set(self.test_ids))
+        if both:
+            raise ValueError(f"split {self.name!r}: ids in both train and test: {both}")
+
+
+def leave_one_surgeon_out(trials: Sequence[Trial]) -> list[Split]:
+    """Leave-one-surgeon-out: each surgeon's trials form the test set once.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Trials with unique ids and ``meta["surgeon"]`` set (not None).
+
+    Returns
+    -------
+    list of Split
+        One per surgeon, in sorted order of surgeon, named ``"surgeon=<s>"``;
+        its test ids are that surgeon's trials, its train ids everybody else's.
+
+    Raises
+    ------
+    ValueError
+        If there are no trials, ids repeat, a trial has no surgeon, or fewer
+        than two surgeons are present.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> trials = [T(id="B1", meta={"surgeon": "B"}), T(id="C1", meta={"surgeon": "C"}),
+    ...           T(id="B2", meta={"surgeon": "B"})]
+    >>> [(s.name, s.train_ids, s.test_ids) for s in leave_one_surgeon_out(trials)]
+    [('surgeon=B', ('C1',), ('B1', 'B2')), ('surgeon=C', ('B1', 'B2'), ('C1',))]
+    """
+    return _leave_one_group_out(trials, "surgeon")
+
+
+def held_out_technique(trials: Sequence[Trial]) -> list[Split]:
+    """Held-out technique: each technique's trials form the test set once.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Trials with unique ids and a known ``meta["technique"]`` (not None):
+        a trial of unknown technique could belong to the held-out one.
+
+    Returns
+    -------
+    list of Split
+        One per technique, in sorted order, named ``"technique=<t>"``; test ids
+        are that technique's trials, train ids all other trials.
+
+    Raises
+    ------
+    ValueError
+        If there are no trials, ids repeat, a trial's technique is unknown, or
+        fewer than two techniques are present.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> trials = [T(id="a", meta={"technique": "left_to_right"}), T(id="b", meta={"technique": "vertical"})]
+    >>> [s.name for s in held_out_technique(trials)]
+    ['technique=left_to_right', 'technique=vertical']
+    """
+    return _leave_one_group_out(trials, "technique")
+
+
+def k_fold(trials: Sequence[Trial], k: int, seed: int) -> list[Split]:
+    """k-fold cross-validation over trials: every trial is tested exactly once.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Trials with unique ids.
+    k : int
+        Number of folds, ``2 <= k <= len(trials)``.
+    seed : int
+        Seed of the shuffle (``numpy.random.default_rng(seed).permutation``);
+        same trials, k and seed give the same folds.
+
+    Returns
+    -------
+    list of Split
+        ``k`` splits named ``"fold=<i>/<k>"`` (i from 1); fold sizes differ by
+        at most one (``numpy.array_split`` of the shuffled trials).
+
+    Raises
+    ------
+    ValueError
+        If there are no trials, ids repeat, or k is not a whole number in
+        ``[2, len(trials)]``.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> trials = [T(id=f"t{i}", meta={}) for i in range(5)]
+    >>> sorted(len(s.test_ids) for s in k_fold(trials, 2, seed=0))
+    [2, 3]
+    """
+    ids = _ids(trials)
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 2 <= k <= len(ids):
+        raise ValueError(f"k-fold needs a whole number of folds in [2, {len(ids)}] for {len(ids)} trials, got {k!r}")
+    order = np.random.default_rng(seed).permutation(len(ids))
+    splits = []
+    for fold, members in enumerate(np.array_split(order, k), start=1):
+        held_out = set(members.tolist())
+        splits.append(
+            Split(
+                f"fold={fold}/{k}",
+                [i for n, i in enumerate(ids) if n not in held_out],
+                [i for n, i in enumerate(ids) if n in held_out],
+            )
+        )
+    return splits
+
+
+def held_out_nuisance(
+    trials: Sequence[Trial], key: str, low: float, high: float, *, train_inside: bool = True
+) -> list[Split]:
+    """Held-out nuisance range: train on one side of ``[low, high]``, test on the other.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Trials with unique ids and a numeric value for ``key`` (see
+        :func:`nuisance_value` for where it is looked up).
+    key : str
+        Dotted nuisance name, e.g. ``"light.intensity"``.
+    low, high : float
+        Closed range ``low <= value <= high``, ``low <= high``.
+    train_inside : bool
+        True: train on trials inside the range, test on those outside (a test
+        of extrapolation). False: the other way round (interpolation).
+
+    Returns
+    -------
+    list of Split
+        A single split, named ``"<key> train in [low, high]"`` or
+        ``"<key> train outside [low, high]"``.
+
+    Raises
+    ------
+    ValueError
+        If there are no trials, ids repeat, a trial lacks the key or its value
+        is not a finite number, the range is empty, or one side of the split
+        has no trial.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> trials = [T(id=f"t{i}", meta={"light.intensity": v}) for i, v in enumerate([0.2, 0.5, 0.9])]
+    >>> held_out_nuisance(trials, "light.intensity", 0.0, 0.6)
+    [Split(name='light.intensity train in [0, 0.6]', train_ids=('t0', 't1'), test_ids=('t2',))]
+    """
+    ids = _ids(trials)
+    for name, bound in (("low", low), ("high", high)):
+        if not _is_finite_number(bound):
+            raise ValueError(f"held-out nuisance: {name} must be a finite number, got {bound!r}")
+    if low > high:
+        raise ValueError(f"held-out nuisance: empty range, low {low!r} > high {high!r}")
+    inside = []
+    for trial in trials:
+        value = nuisance_value(trial, key)
+        if not _is_finite_number(value):
+            raise ValueError(f"trial {trial.id!r}: nuisance {key!r} must be a finite number, got {value!r}")
+        inside.append(low <= value <= high)
+    train = [i for i, is_in in zip(ids, inside) if is_in == train_inside]
+    test = [i for i, is_in in zip(ids, inside) if is_in != train_inside]
+    name = f"{key} train {'in' if train_inside else 'outside'} [{low:g}, {high:g}]"
+    for side, members in (("train", train), ("test", test)):
+        if not members:
+            raise ValueError(f"held-out nuisance {name!r}: no trial left for {side}")
+    return [Split(name, train, test)]
+
+
+def nuisance_value(trial: Trial, key: str) -> Any:
+    """Look up a nuisance value in a trial's metadata.
+
+    Places tried, first hit wins: ``meta[key]`` (a flat dotted key, as our
+    datasets' ``index.jsonl`` writes them), then ``meta["nuisance"][key]``,
+    then the dotted path through nested dicts (``meta["light"]["intensity"]``),
+    then the same path under ``meta["nuisance"]``.
+
+    Parameters
+    ----------
+    trial : Trial
+        The trial.
+    key : str
+        Dotted nuisance name, e.g. ``"light.intensity"``.
+
+    Returns
+    -------
+    object
+        The stored value, as stored.
+
+    Raises
+    ------
+    ValueError
+        If none of the places holds the key.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> nuisance_value(T(id="t", meta={"nuisance": {"light": {"intensity": 0.7}}}), "light.intensity")
+    0.7
+    """
+    nested = trial.meta.get("nuisance")
+    sources = [trial.meta, nested] if isinstance(nested, Mapping) else [trial.meta]
+    for source in sources:
+        if key in source:
+            return source[key]
+    for source in sources:
+        found, value = _walk(source, key.split("."))
+        if found:
+            return value
+    raise ValueError(f"trial {trial.id!r} has no nuisance value {key!r} (looked in meta and meta['nuisance'])")
+
+
+def _leave_one_group_out(trials: Sequence[Trial], key: str) -> list[Split]:
+    """One split per value of ``meta[key]``, that value's trials held out."""
+    ids = _ids(trials)
+    groups: list[Hashable] = []
+    for trial in trials:
+        value = trial.meta.get(key)
+        if value is None:
+            raise ValueError(f"trial {trial.id!r} has no {key} (meta[{key!r}] is missing or None)")
+        groups.append(value)
+    values = sorted(set(groups), key=lambda v: (str(v), repr(v)))
+    if len(values) < 2:
+        raise ValueError(f"leave-one-{key}-out needs trials of at least 2 {key}s, got {[str(v) for v in values]}")
+    return [
+        Split(
+            f"{key}={value}",
+            [i for i, group in zip(ids, groups) if group != value],
+            [i for i, group in zip(ids, groups) if group == value],
+        )
+        for value in values
+    ]
+
+
+def _ids(trials: Sequence[Trial]) -> list[str]:
+    """The trials' ids, checked to be present and unique."""
+    if not trials:
+        raise ValueError("no trials to split")
+    ids = [trial.id for trial in trials]
+    repeated = _repeated(ids)
+    if repeated:
+        raise ValueError(f"trial ids must be unique, repeated: {repeated}")
+    return ids
+
+
+def _repeated(ids: Sequence[str]) -> list[str]:
+    return sorted(i for i, n in Counter(ids).items() if n > 1)
+
+
+def _walk(source: Mapping, parts: list[str]) -> tuple[bool, Any]:
+    """Follow ``parts`` through nested mappings: (found, value)."""
+    value: Any = source
+    for part in parts:
+        if not isinstance(value, Mapping) or part not in value:
+            return False, None
+        value = value[part]
+    return True, value
+
+
+def _is_finite_number(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
