@@ -77,6 +77,9 @@ class IKSolver:
         Further attempts from random joint seeds (drawn from `rng`) if the first fails.
     rng : numpy.random.Generator, optional
         Source of restart seeds; default ``np.random.default_rng(0)`` (deterministic).
+    limit_margin : float
+        Keep this far inside every joint limit (rad, or m for slides): planners use a margin so that
+        the executed motion, which tracks slightly differently, stays within the true limits.
 
     Examples
     --------
@@ -90,8 +93,12 @@ class IKSolver:
 
     def __init__(self, scene: SurgicalScene, arm: str, *, pos_tol: float = 2e-5, rot_tol: float = 2e-4,
                  rot_weight: float = 0.02, max_iters: int = 60, restarts: int = 12,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, limit_margin: float = 0.0):
         self.scene, self.arm = scene, scene.arms[arm]
+        a = self.arm
+        margin = np.where(a.lower == a.upper, 0.0, limit_margin)
+        margin[2] = min(limit_margin, 0.01)  # the insertion slide is in metres
+        self.lower, self.upper = a.lower + margin, a.upper - margin
         self.pos_tol, self.rot_tol, self.rot_weight = pos_tol, rot_tol, rot_weight
         self.max_iters, self.restarts = max_iters, restarts
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -114,7 +121,7 @@ class IKSolver:
         return self._jacp[:, cols], self._jacr[:, cols]
 
     def _attempt(self, q: np.ndarray, pos: np.ndarray, rot: np.ndarray | None):
-        lo, hi = self.arm.lower, self.arm.upper
+        lo, hi = self.lower, self.upper
         q = np.clip(q, lo, hi)
         lam, w = 1e-4, self.rot_weight
 
@@ -164,7 +171,7 @@ class IKSolver:
         seeds = [seed, self.scene.home[self.arm.name]]
         for k in range(self.restarts + 2):
             if k >= len(seeds):
-                s = self.rng.uniform(self.arm.lower, self.arm.upper)
+                s = self.rng.uniform(self.lower, self.upper)
                 if self.arm.name == ECM:
                     s[3] = seed[3]
                 seeds.append(s)

@@ -24,12 +24,11 @@ def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
     return s ** 3 * (10.0 - 15.0 * s + 6.0 * s ** 2)
 
 
-def interpolate_pose(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray,
-                     s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pose at scaled time ``s`` in [0, 1] between two poses: linear position, slerp rotation."""
-    a = float(min_jerk(s))
+def _line(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray):
+    """Path ``s -> pose`` from one pose to another: straight position, slerped rotation."""
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
-    return (1 - a) * np.asarray(p0) + a * np.asarray(p1), slerp(a).as_matrix()
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    return lambda s: ((1 - s) * p0 + s * p1, slerp(s).as_matrix())
 
 
 class MotionController:
@@ -91,23 +90,34 @@ class MotionController:
         mujoco.mj_forward(sc.model, sc.data)
         self._goal.clear()
 
-    def move(self, targets: dict[str, tuple[np.ndarray, np.ndarray | None]], duration: float,
-             on_tick: Callable[[], None] | None = None) -> None:
-        """Move the named arms along minimum-jerk paths to their target poses in `duration` s.
+    def follow(self, paths: dict[str, Callable[[float], tuple[np.ndarray, np.ndarray | None]]],
+               duration: float, on_tick: Callable[[], None] | None = None) -> None:
+        """Move the named arms along parametric tooltip paths ``s -> (pos, rot)``, s in [0, 1].
 
-        Arms not named hold still. `on_tick` is called after every control period (to record).
+        ``s`` advances with minimum-jerk timing over `duration` seconds (so motions start and end at
+        rest); the path functions give the geometry. Arms not named hold still. `on_tick` is called
+        after every control period (to record).
         """
-        # Start from the commanded pose, not the (slightly lagging) measured one.
-        start = {arm: self.commanded_pose(arm) for arm in targets}
         n = max(1, int(round(duration / self.dt)))
         for k in range(1, n + 1):
-            for arm, (p1, R1) in targets.items():
-                p0, R0 = start[arm]
-                p, R = interpolate_pose(p0, R0, p1, R0 if R1 is None else R1, k / n)
-                self.command(arm, p, R)
+            s = float(min_jerk(k / n))
+            for arm, path in paths.items():
+                self.command(arm, *path(s))
             self.tick()
             if on_tick is not None:
                 on_tick()
+
+    def move(self, targets: dict[str, tuple[np.ndarray, np.ndarray | None]], duration: float,
+             on_tick: Callable[[], None] | None = None) -> None:
+        """Move the named arms along straight tooltip lines (slerped rotation) to target poses.
+
+        Paths start from the commanded pose (not the slightly lagging measured one).
+        """
+        paths = {}
+        for arm, (p1, R1) in targets.items():
+            p0, R0 = self.commanded_pose(arm)
+            paths[arm] = _line(p0, R0, p1, R0 if R1 is None else R1)
+        self.follow(paths, duration, on_tick)
 
     def move_joints(self, targets: dict[str, np.ndarray], duration: float,
                     on_tick: Callable[[], None] | None = None) -> None:
@@ -145,4 +155,4 @@ def grasp_pose(point: np.ndarray, wire_dir: np.ndarray, approach: np.ndarray,
     return np.asarray(point, float) + grasp_offset * z, R
 
 
-__all__ = ["MotionController", "UnreachableError", "grasp_pose", "interpolate_pose", "min_jerk"]
+__all__ = ["MotionController", "UnreachableError", "grasp_pose", "min_jerk"]

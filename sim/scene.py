@@ -66,16 +66,16 @@ class SceneConfig:
     # Needle: half circle, radius 13 mm (26 mm across), wire radius; thread: chain of capsules.
     needle_radius: float = 0.013
     needle_wire_radius: float = 0.0004
-    needle_segments: int = 16
+    needle_segments: int = 10
     needle_start: Vec3 = (-0.012, 0.016, 0.0)  # where the needle lies at reset (pad frame, on the surface)
     thread_length: float = 0.10
-    thread_segments: int = 24
+    thread_segments: int = 16
     thread_radius: float = 0.0004
     # Camera and rendering.
     camera_fovy_deg: float = 60.0
     max_render_size: int = 1024  # off-screen framebuffer edge; renders up to this size
     # Physics.
-    timestep: float = 0.001
+    timestep: float = 0.002
 
     def __post_init__(self) -> None:
         for name in ("tissue_size",):
@@ -207,9 +207,9 @@ def build_mjcf(cfg: SceneConfig) -> mjcf.RootElement:
     for side in PSMS:
         jaw_body = root.find("body", f"{side}/wrist_yaw_link")
         root.equality.add("weld", name=f"grasp_{side}", body1=jaw_body, body2="needle", active=False,
-                          solref=(0.002, 1.0), solimp=(0.99, 0.999, 0.0005, 0.5, 2))
+                          solref=(0.004, 1.0), solimp=(0.99, 0.999, 0.0005, 0.5, 2))
     root.equality.add("weld", name="lodge", body1="tissue", body2="needle", active=False,
-                      solref=(0.002, 1.0), solimp=(0.99, 0.999, 0.0005, 0.5, 2))
+                      solref=(0.004, 1.0), solimp=(0.99, 0.999, 0.0005, 0.5, 2))
     return root
 
 

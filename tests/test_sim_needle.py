@@ -87,13 +87,13 @@ def test_released_in_the_air_it_falls_without_a_jump(held):
     scene.release("psm_left")
     assert scene.needle_holder() is None
     traj = [z0]
-    for _ in range(400):  # 0.4 s, one physics step at a time
+    for _ in range(int(0.4 / scene.config.timestep)):  # 0.4 s, one physics step at a time
         scene.step(1)
         traj.append(scene.data.xpos[scene.needle_body].copy())
     traj = np.array(traj)
     steps = np.linalg.norm(np.diff(traj, axis=0), axis=1)
     dt, g = scene.config.timestep, 9.81
-    assert steps[0] < 1e-5                                     # no jump at the release
+    assert steps[0] < g * dt * dt + 1e-5                       # no jump at the release: one step of fall
     assert np.all(steps <= g * dt * dt * np.arange(1, len(steps) + 1) + 2e-4)  # never faster than free fall
     assert traj[-1, 2] < z0[2] - 0.01                          # it fell ...
     assert traj[-1, 2] > -0.001                                 # ... onto the pad, not through it

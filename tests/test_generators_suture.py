@@ -1,0 +1,162 @@
+"""Scripted running suture: label grammar, durations, needle path, technique and style in the motion."""
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from generators.states import MEAN_DURATIONS, STATE_CODES, grammar_errors, state_id, to_jigsaws
+from generators.styles import SURGEONS, TECHNIQUES
+from generators.suture import TaskSpec, run_trial
+from stisenet.cluster import ClusterConfig, cluster_trials
+from stisenet.trial import Trial
+
+SCALE = 0.25   # state durations at a quarter of the paper's means keep the suite fast
+N_THROWS = 2
+
+
+def _tip_logger(log):
+    def on_tick(script):
+        tip = script.scene.data.site_xpos[script.scene.sites["needle_tip"]].copy()
+        log.append((script.current_throw, script.current_state, tip))
+    return on_tick
+
+
+@pytest.fixture(scope="module")
+def trials():
+    """21 trials: 7 per technique, surgeons cycling through the five default styles."""
+    out = []
+    techniques, surgeons = list(TECHNIQUES), list(SURGEONS)
+    for i in range(21):
+        task = TaskSpec(technique=techniques[i % 3], surgeon=surgeons[i % 5], n_throws=N_THROWS,
+                        duration_scale=SCALE)
+        log = []
+        res = run_trial(task, seed=100 + i, on_tick=_tip_logger(log))
+        out.append((task, res, log))
+    return out
+
+
+def test_every_frame_is_labelled_and_the_order_is_legal(trials):
+    for task, res, _ in trials:
+        state = res.arrays["state"]
+        assert np.all(state >= 0)
+        assert grammar_errors(state, n_throws=task.n_throws) == []
+
+
+def test_grammar_checker_rejects_illegal_orders():
+    ids = [state_id(c) for c in "S1 S6 S2 S3 S9 S7 S5 S8 S10".split()]
+    assert grammar_errors(ids, 1) == []
+    assert grammar_errors(ids, 2) == ["1 throws, expected 2"]
+    swapped = ids.copy()
+    swapped[3], swapped[4] = swapped[4], swapped[3]
+    assert grammar_errors(swapped) and "grammar" in grammar_errors(swapped)[0]
+    assert "unlabelled" in grammar_errors(ids + [-1])[0]
+
+
+def test_endoscope_state_coincides_with_camera_follow_and_camera_motion(trials):
+    s11 = state_id("S11")
+    seen = 0
+    for _, res, _ in trials:
+        a = res.arrays
+        follow = a["events"][:, res.meta["event_names"].index("camera_follow")]
+        np.testing.assert_array_equal(follow == 1, a["state"] == s11)
+        seen += int(follow.sum())
+        # the endoscope moves during S11 and nowhere else (beyond servo settling under 0.1 mm a frame)
+        cols = res.meta["kinematics_columns"]
+        ecm = a["kinematics"][:, [cols.index(f"ecm.pos_{c}") for c in "xyz"]]
+        moved = np.r_[False, np.linalg.norm(np.diff(ecm, axis=0), axis=1) > 1e-4]
+        assert not np.any(moved & (a["state"] != s11))
+    assert seen > 0
+
+
+def test_mean_state_durations_match_the_configured_means(trials):
+    durations = {c: [] for c in STATE_CODES}
+    for task, res, _ in trials:
+        for seg in res.meta["segments"]:
+            durations[seg["state"]].append((seg["end_frame"] - seg["start_frame"]) / task.fps)
+    for code, d in durations.items():
+        if not d:
+            assert code in ("S4", "S11"), f"{code} never happened"
+            continue
+        expected = MEAN_DURATIONS[code] * SCALE
+        assert abs(np.mean(d) / expected - 1) < 0.25, f"{code}: mean {np.mean(d):.2f} s vs {expected:.2f} s"
+
+
+def test_needle_tip_passes_through_entry_and_exit(trials):
+    for _, res, log in trials:
+        for j, throw in enumerate(res.meta["throws"]):
+            tips = np.array([tip for (t, state, tip) in log if t == j and state == "S3"])
+            assert len(tips) > 10
+            for key in ("entry", "exit"):
+                d = np.linalg.norm(tips - np.asarray(throw[key]), axis=1).min()
+                assert d < 2e-3, f"throw {j}: tip passes {d * 1000:.2f} mm from the {key}"
+            # and in between it is under the tissue surface
+            assert tips[:, 2].min() < -5e-4
+
+
+def test_thread_is_drawn_by_the_pulling_states(trials):
+    _, res, _ = trials[0]
+    pose = res.arrays["needle_pose"]
+    state = res.arrays["state"]
+    for code in ("S7", "S8"):
+        sel = state == state_id(code)
+        assert np.linalg.norm(pose[sel][-1, :3] - pose[sel][0, :3]) > 0.005  # the needle travels, thread in tow
+
+
+def _as_trial(res, i):
+    a = res.arrays
+    return Trial(id=f"t{i}", kinematics=a["kinematics"], state=a["state"].astype(np.int64), events=a["events"],
+                 meta={"surgeon": res.meta["surgeon"], "technique": res.meta["technique"], "fps": res.meta["fps"]},
+                 kinematics_columns=res.meta["kinematics_columns"], state_names=res.meta["state_names"],
+                 event_names=res.meta["event_names"])
+
+
+def test_dtw_kmeans_recovers_the_technique(trials):
+    """3 techniques x 6 trials, DTW k-means with k = 3 on the PSM kinematics: ARI >= 0.8."""
+    picked = {t: [] for t in TECHNIQUES}
+    for task, res, _ in trials:
+        if len(picked[task.technique]) < 6:
+            picked[task.technique].append(res)
+    items = [_as_trial(r, i) for i, r in enumerate(sum(picked.values(), []))]
+    result = cluster_trials(items, ClusterConfig(k_range=(3,), target_hz=2.0, n_init=3, seed=0))
+    truth = [t.meta["technique"] for t in items]
+    ari = adjusted_rand_score(truth, [result.labels[t.id] for t in items])
+    assert ari >= 0.8, f"ARI {ari:.2f}"
+
+
+def test_surgeon_style_changes_durations_and_paths_but_not_the_grammar():
+    runs = {s: run_trial(TaskSpec(technique="left_to_right", surgeon=s, n_throws=1, duration_scale=SCALE), seed=5)
+            for s in ("surgeon_a", "surgeon_b")}
+    a, b = runs["surgeon_a"].arrays, runs["surgeon_b"].arrays
+    for r in runs.values():
+        assert grammar_errors(r.arrays["state"], n_throws=1) == []
+    assert len(b["time"]) > 1.15 * len(a["time"])            # surgeon_b is slower
+    cols = runs["surgeon_a"].meta["kinematics_columns"]
+    z = cols.index("psm_right.pos_z")
+    assert b["kinematics"][:, z].mean() > a["kinematics"][:, z].mean() + 5e-4   # and works higher up
+
+
+def test_same_seed_same_trial_and_seed_matters():
+    task = TaskSpec(technique="vertical_back_and_forth", surgeon="surgeon_d", n_throws=1, duration_scale=0.2)
+    r1, r2, r3 = run_trial(task, seed=9), run_trial(task, seed=9), run_trial(task, seed=10)
+    for key in r1.arrays:
+        assert r1.arrays[key].tobytes() == r2.arrays[key].tobytes(), key
+    assert r1.meta["segments"] == r2.meta["segments"]
+    assert r1.arrays["kinematics"].shape != r3.arrays["kinematics"].shape or \
+        r1.arrays["kinematics"].tobytes() != r3.arrays["kinematics"].tobytes()
+
+
+def test_jigsaws_map_covers_the_suturing_gestures():
+    g = to_jigsaws(np.arange(len(STATE_CODES)))
+    assert set(g[g > 0]) <= {1, 2, 3, 4, 5, 6, 8, 9, 10, 11}
+    assert g[state_id("S11")] == -1 and to_jigsaws([-1])[0] == -1
+
+
+def test_bad_task_specs_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown technique"):
+        TaskSpec(technique="zigzag")
+    with pytest.raises(ValueError, match="unknown surgeon"):
+        TaskSpec(surgeon="nobody")
+    with pytest.raises(ValueError, match="whole multiple"):
+        TaskSpec(fps=30, control_hz=100)
+    with pytest.raises(ValueError, match="unknown state"):
+        TaskSpec(durations={"S99": 1.0})
