@@ -1,0 +1,150 @@
+"""A trained run as a model: :func:`load_run` and whole-trial prediction.
+
+``load_run(RUN)`` rebuilds the model of a :func:`stisenet.train.train` run folder from its
+config.json and a checkpoint, in eval mode. Called on a batch dict it returns per-frame state
+logits (B, T, C) — a tensor, not StiseNet's output dict (DESIGN.md). The batch holds the model's
+own inputs, exactly what :class:`stisenet.windows.WindowDataset` yields with the run's
+:class:`~stisenet.windows.InputSpec` (``run.spec``): ``"kin"`` (B, T, K) the normalised kinematic
+features, ``"evt"`` (B, T, E) 0/1 events, ``"vis"`` (B, T, C, S, S) float images (or
+``"vis_features"``, see :class:`stisenet.train.VisualFeatureStiseNet`), at the model's frame rate.
+
+Whole trials (:meth:`RunModel.trial_logits`, :meth:`RunModel.predict_trial`). The model was
+trained on windows of ``t_obs`` model frames and predicts with windows of that length: model
+frame t is read at position ``t - s(t)`` of the window starting at
+``s(t) = clip(t - offset, 0, n - t_obs)``, where
+
+- causal model: ``offset = t_obs - 1``, the window ending at t. The first ``t_obs - 1`` frames
+  are read from the first window, where a causal model's logits at t still see frames <= t only;
+- non-causal model: ``offset = t_obs // 2``, the window centred on t (shifted inside the trial at
+  its ends), so each frame has about ``t_obs / 2`` frames of context on either side, as in training.
+
+A trial shorter than ``t_obs`` model frames is read as one window. Logits are mapped back from
+the model's frame rate to the trial's own by :func:`stisenet.windows.model_frame_of` (the latest
+model frame at or before each frame), so a causal prediction at frame i depends on the trial's
+frames <= i only. The visual trunk runs once per model frame (its output is per-frame) and the
+windows read its features.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from stisenet.train import (
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    LAST_CHECKPOINT,
+    TrainConfig,
+    VisualFeatureStiseNet,
+    load_checkpoint,
+)
+from stisenet.trial import Trial
+from stisenet.windows import InputSpec, compute_visual_features, model_frame_of
+
+__all__ = ["RunModel", "load_run"]
+
+
+class RunModel(nn.Module):
+    """A trained StiseNet with what it needs to read trials: input spec, vocabularies, run config.
+
+    Parameters
+    ----------
+    model : VisualFeatureStiseNet
+        The trained network.
+    spec : InputSpec
+        How trials become its inputs (fps, kinematic features and their normaliser, images).
+    run_config : dict
+        The run's config.json.
+
+    Attributes
+    ----------
+    state_names : list of str
+        Class c of the logits is state ``state_names[c]``.
+    event_names : list of str
+        The event columns the model reads (empty without ``"evt"``).
+    """
+
+    def __init__(self, model: VisualFeatureStiseNet, spec: InputSpec, run_config: dict):
+        super().__init__()
+        self.model, self.spec, self.run_config = model, spec, run_config
+        self.state_names = list(run_config["state_names"])
+        self.event_names = list(run_config["event_names"])
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Per-frame state logits (B, T, C) of a batch of model inputs (see the module notes)."""
+        return self.model(batch)["logits"]
+
+    @torch.no_grad()
+    def trial_logits(self, trial: Trial, *, batch_size: int = 64) -> torch.Tensor:
+        """State logits of every frame of a trial, at the trial's own frame rate.
+
+        Parameters
+        ----------
+        trial : Trial
+            A trial with the run's kinematic layout, events and images as the model needs.
+        batch_size : int
+            Windows (and, for images, frames) per forward pass.
+
+        Returns
+        -------
+        torch.Tensor
+            (trial.n_frames, C) float32 logits on the model's device.
+        """
+        if trial.n_frames == 0:
+            raise ValueError(f"trial {trial.id!r} has no frames")
+        device = next(self.parameters()).device
+        seq = self.spec.encode(trial, images=False)
+        inputs = {k: torch.from_numpy(seq[k]).to(device) for k in ("kin", "evt") if k in seq}
+        if "vis" in self.spec.modalities:
+            features = compute_visual_features([trial], self.spec, self.model.frame_features,
+                                               batch_size=batch_size, device=device)
+            inputs["vis_features"] = features[trial.id].to(device)
+        n = len(seq["state"])
+        length = min(self.model.config.t_obs, n)
+        offset = length - 1 if self.model.config.causal else length // 2
+        starts = np.clip(np.arange(n) - offset, 0, n - length)  # window start of every model frame
+        windows = np.unique(starts)
+        logits = torch.cat([
+            self({k: torch.stack([v[s:s + length] for s in chunk]) for k, v in inputs.items()})
+            for chunk in (windows[i:i + batch_size] for i in range(0, len(windows), batch_size))
+        ])  # (n_windows, length, C)
+        at_model_rate = logits[np.searchsorted(windows, starts), np.arange(n) - starts]  # (n, C)
+        return at_model_rate[model_frame_of(trial.n_frames, trial.meta["fps"], self.spec.fps)]
+
+    def predict_trial(self, trial: Trial, *, batch_size: int = 64) -> np.ndarray:
+        """Predicted state id of every frame of a trial, at its own frame rate: (trial.n_frames,) int64."""
+        return self.trial_logits(trial, batch_size=batch_size).argmax(-1).cpu().numpy().astype(np.int64)
+
+
+def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
+             checkpoint: str | Path | None = None) -> RunModel:
+    """The trained model of a run folder, in eval mode, with no parameter requiring grad.
+
+    Parameters
+    ----------
+    run_dir : str or pathlib.Path
+        A :func:`stisenet.train.train` output folder.
+    device : str or torch.device
+        Where the model goes.
+    checkpoint : str or pathlib.Path, optional
+        A checkpoint of that run; default ``run_dir/checkpoints/last.pt``.
+
+    Returns
+    -------
+    RunModel
+        Callable on a batch dict, returning (B, T, C) logits; see the module notes.
+    """
+    run_dir = Path(run_dir)
+    config_file = run_dir / CONFIG_FILE
+    if not config_file.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a training run: it has no {CONFIG_FILE}")
+    run_config = json.loads(config_file.read_text())
+    model = VisualFeatureStiseNet(TrainConfig.from_dict(run_config["train"]).model)
+    model.load_state_dict(load_checkpoint(checkpoint or run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT)["model"])
+    run = RunModel(model, InputSpec.from_dict(run_config["inputs"]), run_config).to(device)
+    run.requires_grad_(False)
+    return run.eval()

@@ -1,0 +1,718 @@
+"""Training StiseNet on Trials: the run folder, exact resume, DistributedDataParallel.
+
+Run folder (``out_dir``)::
+
+    config.json              the resolved run: TrainConfig (model sizes resolved from the data), the
+                             input spec (fps, kinematic feature names, normaliser statistics, image
+                             size), state and event names, technique vocabulary, trial ids, world size
+    log.jsonl                one line per update: "step" (0-based update index), "epoch", "phase"
+                             ("p1"/"p2") and every loss term of ``stisenet_losses``
+    val.jsonl                one line per validation: "step" (updates done), "loss_m" (mean over the
+                             labelled frames of the validation windows), "accuracy" (% of those frames)
+    checkpoints/last.pt      written every ``ckpt_every`` updates and at the end, atomically
+    checkpoints/step-XXXXXXXX.pt   the same, kept, with ``keep_checkpoints``
+
+Exact resume. A checkpoint holds only tensors and primitive containers (it loads with
+``torch.load(weights_only=True)``): the model, both Adam states and the schedule position, and the
+RNG states (torch, CUDA, numpy, python) of every rank. The data position needs no state of its
+own: each update consumes one batch and an epoch has a fixed number of batches, so the update
+count gives the epoch and the batch within it; the order of an epoch is a permutation seeded by
+``seed + epoch`` (``DistributedSampler``'s rule), and a resumed epoch starts its sampler at the
+first batch not yet consumed. Resuming therefore replays exactly what an uninterrupted run does:
+same log lines, bit-identical weights on CPU (on CUDA up to the non-determinism of its kernels).
+On resume, log lines past the checkpoint (written after it by a run that was then killed) are
+dropped, and the resolved config must equal the stored one (same data, same settings) except for
+the :data:`OPERATIONAL_FIELDS` (logging, validation and checkpoint periods, loader workers).
+
+DistributedDataParallel. Under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) a gloo
+(CPU) or NCCL (CUDA, one GPU per process, ``cuda:LOCAL_RANK``) process group is set up, every
+rank reads its own shard (``DistributedSampler`` with the same seed), gradients are averaged
+across ranks, and only rank 0 writes files; logged losses are the means over the ranks.
+The scheduled optimizer updates one side per batch, P1 with ``backward(inputs=P1)`` and P2 with a
+second forward through P2 alone, which a DDP wrapper around the whole model cannot follow: it
+waits for a gradient of every parameter in the forward graph, and ``backward(inputs=P1)`` never
+produces P2's (``find_unused_parameters`` does not help, as P2's parameters are in the graph).
+Our choice: one DDP wrapper per side. Each wraps a module that holds only that side's modules
+(so DDP hooks only that side's parameters) and computes the model's own method: ``forward`` for
+the P1 pass, ``adversaries`` for the P2 pass. In a P1 update every P1 parameter gets a gradient
+and P2's are not DDP's business; in a P2 update P1 runs under ``no_grad``, where its wrapper does
+no gradient bookkeeping. Neither wrapper needs ``find_unused_parameters``, and the model, its
+``state_dict`` and the optimizer stay those of the single-process run.
+Both wrappers broadcast rank 0's weights when built, so every rank starts (and stays) identical.
+
+Frozen visual trunk. With ``freeze_vis_trunk`` the visual trunk keeps its initial weights (from
+``unet_init`` when given, as in the paper); its per-frame features are computed once
+(:func:`stisenet.windows.compute_visual_features`) and the visual LSTM trains on them, which makes
+vision affordable on a CPU. The saved model is a plain StiseNet: at inference it reads images.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import random
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm.auto import tqdm
+
+from stisenet.config import StiseNetConfig
+from stisenet.losses import masked_cross_entropy
+from stisenet.model import StiseNet
+from stisenet.schedule import ScheduledAdversarialOptimizer
+from stisenet.trial import Trial
+from stisenet.unet import PAPER_CLASSES, UNet
+from stisenet.windows import (
+    KIN_SOURCES,
+    InputSpec,
+    WindowDataset,
+    compute_visual_features,
+    technique_ids,
+    technique_vocabulary,
+)
+
+__all__ = ["CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "VAL_LOG_FILE",
+           "TrainConfig", "VisualFeatureStiseNet", "load_checkpoint", "train"]
+
+CONFIG_FILE = "config.json"
+LOG_FILE = "log.jsonl"
+VAL_LOG_FILE = "val.jsonl"
+CHECKPOINT_DIR = "checkpoints"
+LAST_CHECKPOINT = "last.pt"
+FORMAT_VERSION = 1
+#: TrainConfig fields that do not change what a run computes: a resumed run may change them.
+OPERATIONAL_FIELDS = ("log_every", "val_every", "ckpt_every", "keep_checkpoints", "num_workers")
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run besides its data, length and device.
+
+    The learning rate, loss weights, gradient clipping and the P1:P2 schedule are fields of
+    ``model`` (``model.lr`` ...), where :class:`~stisenet.schedule.ScheduledAdversarialOptimizer`
+    reads them; they are not repeated here. ``model.kin_dim``, ``evt_dim``, ``n_classes`` and
+    ``n_techniques`` are resolved from the training trials (the resolved config is in the run's
+    config.json); ``n_techniques`` keeps its value only when the trials carry no technique label.
+
+    Parameters
+    ----------
+    model : StiseNetConfig
+        The model.
+    batch_size : int
+        Windows per batch (per rank under DDP).
+    stride : int
+        Model frames between the starts of consecutive training windows.
+    seed : int
+        Seeds the model initialisation, the data order and the training randomness.
+    log_every : int
+        Updates between refreshes of the progress bar's losses and flushes of log.jsonl.
+    val_every : int
+        Updates between validations; 0: validate only at the end (when there are val trials).
+    ckpt_every : int
+        Updates between checkpoints (one is also written at the end).
+    keep_checkpoints : bool
+        Also keep every checkpoint as ``checkpoints/step-XXXXXXXX.pt``.
+    num_workers : int
+        DataLoader worker processes (0: load in the training process).
+    kin_source : {"psm", "all"}
+        Kinematic blocks (:func:`stisenet.windows.kinematic_features`).
+    technique_clusters : dict of str to int, optional
+        Technique label source: trial id -> cluster id (the clustering output). None: labels
+        from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
+    freeze_vis_trunk : bool
+        Keep the visual trunk fixed and train on its precomputed features (see the module notes).
+    unet_init : str, optional
+        Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
+        ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
+    """
+
+    model: StiseNetConfig = field(default_factory=StiseNetConfig)
+    batch_size: int = 16
+    stride: int = 5
+    seed: int = 0
+    log_every: int = 10
+    val_every: int = 0
+    ckpt_every: int = 500
+    keep_checkpoints: bool = False
+    num_workers: int = 0
+    kin_source: str = "psm"
+    technique_clusters: dict[str, int] | None = None
+    freeze_vis_trunk: bool = False
+    unet_init: str | None = None
+
+    def __post_init__(self):
+        if isinstance(self.model, Mapping):
+            self.model = StiseNetConfig.from_dict(dict(self.model))
+        for name in ("batch_size", "stride", "log_every", "ckpt_every"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
+                _fail(name, f"is {getattr(self, name)!r}", "use a positive integer")
+        for name in ("seed", "val_every", "num_workers"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 0:
+                _fail(name, f"is {getattr(self, name)!r}", "use an integer >= 0")
+        for name in ("keep_checkpoints", "freeze_vis_trunk"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(name, f"is {getattr(self, name)!r}", "use true or false")
+        if self.kin_source not in KIN_SOURCES:
+            _fail("kin_source", f"is {self.kin_source!r}", f"use one of {KIN_SOURCES}")
+        if self.technique_clusters is not None:
+            clusters = self.technique_clusters
+            if not isinstance(clusters, Mapping) or not all(
+                    isinstance(k, str) and _is_int(v) and v >= 0 for k, v in clusters.items()):
+                _fail("technique_clusters", "is not a mapping of trial id to cluster id",
+                      "use {trial_id: integer >= 0, ...}")
+            self.technique_clusters = dict(clusters)
+        if (self.freeze_vis_trunk or self.unet_init is not None) and "vis" not in self.model.modalities:
+            _fail("freeze_vis_trunk" if self.freeze_vis_trunk else "unet_init", "needs 'vis' in model.modalities",
+                  "add 'vis' or drop the option")
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable dict of every field (``model`` as a nested dict)."""
+        return {**dataclasses.asdict(self), "model": self.model.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "TrainConfig":
+        """Build from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ValueError(f"TrainConfig got unknown field(s) {unknown}; remove them (known: {', '.join(known)})")
+        return cls(**d)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _fail(name: str, problem: str, fix: str):
+    raise ValueError(f"TrainConfig.{name} {problem}; {fix}")
+
+
+class VisualFeatureStiseNet(StiseNet):
+    """StiseNet that can take its visual trunk's output precomputed, and freeze that trunk.
+
+    ``batch["vis_features"]`` (B, T, F), the per-frame features of :meth:`frame_features`
+    (F = the trunk's deepest width), stands in for ``batch["vis"]``: the visual LSTM reads it
+    directly, which is what the model computes from the images anyway. Parameters and
+    ``state_dict`` keys are StiseNet's, and batches with images behave exactly as in StiseNet.
+    """
+
+    def __init__(self, config: StiseNetConfig):
+        super().__init__(config)
+        self.vis_trunk_frozen = False
+
+    def freeze_visual_trunk(self) -> None:
+        """Stop training the visual trunk: it leaves P1 and no longer requires gradients."""
+        self.extractors["vis"].trunk.requires_grad_(False)
+        self.vis_trunk_frozen = True
+
+    def p1_parameters(self) -> list[nn.Parameter]:
+        """P1's parameters, without the visual trunk's once it is frozen."""
+        params = super().p1_parameters()
+        if not self.vis_trunk_frozen:
+            return params
+        frozen = {id(p) for p in self.extractors["vis"].trunk.parameters()}
+        return [p for p in params if id(p) not in frozen]
+
+    def frame_features(self, images: torch.Tensor) -> torch.Tensor:
+        """The visual trunk's per-frame output: (N, C, S, S) images -> (N, F) spatial means of its deepest map."""
+        return self.extractors["vis"].trunk(images)[-1].mean(dim=(2, 3))
+
+    def features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """H, as in StiseNet, from ``batch["vis_features"]`` instead of images when it is present."""
+        if "vis_features" not in batch or "vis" not in self.extractors:
+            return super().features(batch)
+        missing = [m for m in self.config.modalities if m != "vis" and m not in batch]
+        if missing:
+            raise ValueError(f"batch lacks {missing}: this model reads {list(self.config.modalities)}")
+        vis = batch["vis_features"].float()
+        width = self.extractors["vis"].trunk.out_channels
+        if vis.ndim != 3 or vis.shape[2] != width:
+            raise ValueError(f"batch['vis_features'] has shape {tuple(vis.shape)}, expected (B, T, {width})")
+        parts = []  # (B, T, n_<name> * directions) each
+        for name, extractor in self.extractors.items():
+            parts.append(extractor.lstm(vis)[0] if name == "vis" else extractor(batch[name].float()))
+        return torch.cat(parts, dim=-1)  # (B, T, h_dim)
+
+
+def train(config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial] | None,
+          out_dir: str | Path, *, max_steps: int, device: str | torch.device = "cpu", resume: bool = True,
+          progress: bool = True) -> VisualFeatureStiseNet:
+    """Train StiseNet on windows of ``train_trials`` until ``max_steps`` updates are done.
+
+    Parameters
+    ----------
+    config : TrainConfig
+        The run's settings.
+    train_trials : sequence of Trial
+        Training trials: they give the windows, the normaliser, the vocabularies.
+    val_trials : sequence of Trial, optional
+        Validated on every ``config.val_every`` updates and at the end.
+    out_dir : str or pathlib.Path
+        The run folder (see the module notes).
+    max_steps : int
+        Total updates of the run (P1 and P2 each count one), not updates of this call: a resumed
+        run stops at the same step as an uninterrupted one.
+    device : str or torch.device
+        ``"cpu"``, ``"cuda"`` ...; under torchrun with CUDA each process takes ``cuda:LOCAL_RANK``.
+    resume : bool
+        Continue from ``out_dir/checkpoints/last.pt`` when it exists; False starts over (the
+        folder's previous config, logs and checkpoints are replaced).
+    progress : bool
+        Show a tqdm progress bar (rank 0 only).
+
+    Returns
+    -------
+    VisualFeatureStiseNet
+        The trained model (unwrapped, on the device).
+
+    Raises
+    ------
+    ValueError
+        On bad settings or data, or when resuming a run whose resolved config differs.
+    """
+    if not _is_int(max_steps) or max_steps < 0:
+        raise ValueError(f"max_steps is {max_steps!r}; use an integer >= 0")
+    group = _ProcessGroup.from_env(device)
+    try:
+        model = _Trainer(config, train_trials, list(val_trials or ()), Path(out_dir), group, progress).run(
+            max_steps, resume)
+    except BaseException:
+        group.close(wait=False)  # the other ranks may never reach a barrier
+        raise
+    group.close(wait=True)
+    return model
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a checkpoint with ``torch.load(weights_only=True)``, on the CPU.
+
+    Returns
+    -------
+    dict
+        ``format_version``, ``step`` (updates done), ``world_size``, ``model`` (state_dict),
+        ``optimizer`` (``ScheduledAdversarialOptimizer.state_dict``), ``rng`` (one entry per rank).
+    """
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if checkpoint.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path} is not a format-{FORMAT_VERSION} StiseNet checkpoint")
+    return checkpoint
+
+
+# ------------------------------------------------------------------ the run ----------------------
+
+@dataclass
+class _ProcessGroup:
+    """Rank, world size and device of this process; a process group when launched by torchrun."""
+
+    rank: int
+    world_size: int
+    device: torch.device
+    owns_group: bool = False
+
+    @classmethod
+    def from_env(cls, device: str | torch.device) -> "_ProcessGroup":
+        device = torch.device(device)
+        world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        if world_size == 1:
+            return cls(0, 1, device)
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(device)
+        owns = not dist.is_initialized()
+        if owns:  # env:// rendezvous: RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        return cls(dist.get_rank(), dist.get_world_size(), device, owns)
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            dist.barrier()
+
+    def gather(self, obj) -> list:
+        """``obj`` of every rank, in rank order."""
+        if self.world_size == 1:
+            return [obj]
+        out = [None] * self.world_size
+        dist.all_gather_object(out, obj)
+        return out
+
+    def mean(self, report: dict) -> dict:
+        """Average the float entries of ``report`` over the ranks."""
+        if self.world_size == 1:
+            return report
+        keys = [k for k, v in report.items() if isinstance(v, float)]
+        values = torch.tensor([report[k] for k in keys], dtype=torch.float64, device=self.device)
+        dist.all_reduce(values)
+        return report | dict(zip(keys, (values / self.world_size).tolist()))
+
+    def close(self, wait: bool) -> None:
+        """Tear down a process group this object set up, after a barrier when ``wait``."""
+        if self.owns_group:
+            if wait:
+                dist.barrier()
+            dist.destroy_process_group()
+
+
+@dataclass
+class _Resolved:
+    """A run's settings once the training data has filled in the data-dependent ones."""
+
+    config: TrainConfig
+    spec: InputSpec
+    state_names: list[str]
+    event_names: list[str]
+    vocabulary: list[str] | None
+    train_ids: list[str]
+    val_ids: list[str]
+    world_size: int
+
+    @classmethod
+    def from_data(cls, config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial],
+                  world_size: int) -> "_Resolved":
+        if not train_trials:
+            raise ValueError("no training trials")
+        trials = [*train_trials, *val_trials]
+        model = config.model
+        state_names = list(train_trials[0].state_names)
+        other = [t.id for t in trials if list(t.state_names) != state_names]
+        if other:
+            raise ValueError(f"trials {other} have another state vocabulary than {train_trials[0].id!r}; "
+                             "map them to one vocabulary first")
+        event_names = []
+        if "evt" in model.modalities:
+            event_names = list(train_trials[0].event_names)
+            other = [t.id for t in trials if t.events is None or list(t.event_names) != event_names]
+            if other or not event_names:
+                raise ValueError(f"trials {other or [train_trials[0].id]} lack the events {event_names}; "
+                                 "drop 'evt' from the modalities or use trials with events")
+        spec = InputSpec.fit(model, train_trials, config.kin_source)
+        vocabulary = None
+        if config.technique_clusters is not None:
+            n_techniques = max(config.technique_clusters.values(), default=-1) + 1
+        else:
+            vocabulary = technique_vocabulary(train_trials)
+            n_techniques = len(vocabulary)
+        sizes = {"n_classes": len(state_names), "n_techniques": n_techniques or model.n_techniques}
+        if "kin" in model.modalities:
+            sizes["kin_dim"] = len(spec.kin_features)
+        if "evt" in model.modalities:
+            sizes["evt_dim"] = len(event_names)
+        resolved = dataclasses.replace(config, model=dataclasses.replace(model, **sizes))
+        return cls(resolved, spec, state_names, event_names, vocabulary, [t.id for t in train_trials],
+                   [t.id for t in val_trials], world_size)
+
+    def techniques(self, trials: Sequence[Trial]) -> list[int]:
+        return technique_ids(trials, vocabulary=self.vocabulary, clusters=self.config.technique_clusters)
+
+    def to_dict(self) -> dict:
+        return {"format_version": FORMAT_VERSION, "train": self.config.to_dict(), "inputs": self.spec.to_dict(),
+                "state_names": self.state_names, "event_names": self.event_names,
+                "technique_vocabulary": self.vocabulary,
+                "trials": {"train": self.train_ids, "val": self.val_ids}, "world_size": self.world_size}
+
+
+class _ResumableSampler(DistributedSampler):
+    """``DistributedSampler`` (shuffled by ``seed + epoch``) that can start an epoch at sample ``start``."""
+
+    def __init__(self, dataset, num_replicas: int, rank: int, seed: int):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
+        self.start = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return itertools.islice(super().__iter__(), self.start, None)
+
+    def __len__(self) -> int:
+        return self.num_samples - self.start
+
+
+class _Side(nn.Module):
+    """One side's modules (P1 or P2) as a module of their own, computing a method of the whole model.
+
+    DDP hooks the parameters of the module it wraps, and only those: wrapping a side makes DDP
+    wait for exactly the gradients that side's update produces.
+    """
+
+    def __init__(self, modules: Sequence[nn.Module], compute):
+        super().__init__()
+        self.parts = nn.ModuleList(modules)
+        self.compute = compute  # a bound method of the model; the parameters it trains are those of self.parts
+
+    def forward(self, *args):
+        return self.compute(*args)
+
+
+class _DistributedStiseNet(nn.Module):
+    """What ScheduledAdversarialOptimizer sees under DDP: the P1 pass and the P2 pass, each through its own DDP."""
+
+    def __init__(self, model: VisualFeatureStiseNet, device: torch.device):
+        super().__init__()
+        device_ids = [device] if device.type == "cuda" else None
+        self.module = model
+        self.config = model.config
+        self.p1 = DistributedDataParallel(_Side(list(model.p1_modules().values()), model.forward), device_ids)
+        p2 = list(model.p2_modules().values())
+        self.p2 = DistributedDataParallel(_Side(p2, model.adversaries), device_ids) if p2 else None
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.p1(batch)
+
+    def adversaries(self, e1: torch.Tensor, e2: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.p2(e1, e2)
+
+    def p1_parameters(self) -> list[nn.Parameter]:
+        return self.module.p1_parameters()
+
+    def p2_parameters(self) -> list[nn.Parameter]:
+        return self.module.p2_parameters()
+
+
+class _Trainer:
+    """One call of :func:`train`: set-up, the update loop, logs and checkpoints."""
+
+    def __init__(self, config: TrainConfig, train_trials: Sequence[Trial], val_trials: list[Trial], out: Path,
+                 group: _ProcessGroup, progress: bool):
+        self.group, self.out, self.progress = group, out, progress
+        self.resolved = _Resolved.from_data(config, train_trials, val_trials, group.world_size)
+        self.config = cfg = self.resolved.config
+        self.device = group.device
+
+        _seed_everything(cfg.seed)  # model initialisation: the same on every rank
+        self.model = VisualFeatureStiseNet(cfg.model).to(self.device)
+        if cfg.unet_init is not None:
+            unet = UNet(3, len(PAPER_CLASSES), cfg.model.vis_width, cfg.model.vis_depth)
+            unet.load_state_dict(torch.load(cfg.unet_init, map_location="cpu", weights_only=True))
+            self.model.extractors["vis"].init_from_unet(unet.to(self.device))
+        visual_features = None
+        if cfg.freeze_vis_trunk:
+            self.model.freeze_visual_trunk()
+            visual_features = compute_visual_features([*train_trials, *val_trials], self.resolved.spec,
+                                                      self.model.frame_features, device=self.device)
+
+        m = cfg.model
+        dataset = WindowDataset(train_trials, self.resolved.spec, t_obs=m.t_obs, stride=cfg.stride,
+                                techniques=self.resolved.techniques(train_trials), visual_features=visual_features)
+        self.sampler = _ResumableSampler(dataset, group.world_size, group.rank, cfg.seed)
+        self.loader_generator = torch.Generator()
+        pin = self.device.type == "cuda"
+        self.loader = DataLoader(dataset, cfg.batch_size, sampler=self.sampler, num_workers=cfg.num_workers,
+                                 generator=self.loader_generator, pin_memory=pin)
+        self.batches_per_epoch = math.ceil(self.sampler.num_samples / cfg.batch_size)
+        self.val_loader = None
+        if val_trials and group.is_main:
+            val_set = WindowDataset(val_trials, self.resolved.spec, t_obs=m.t_obs, stride=cfg.stride,
+                                    techniques=self.resolved.techniques(val_trials), visual_features=visual_features)
+            self.val_loader = DataLoader(val_set, cfg.batch_size, num_workers=cfg.num_workers, pin_memory=pin)
+        stepper = self.model if group.world_size == 1 else _DistributedStiseNet(self.model, self.device)
+        self.optimizer = ScheduledAdversarialOptimizer(stepper)
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def run(self, max_steps: int, resume: bool) -> VisualFeatureStiseNet:
+        cfg = self.config
+        resumed = self._restore(resume)
+        if not resumed and max_steps == 0:
+            self._save_checkpoint(0)  # a run of 0 steps still leaves a loadable model
+        main = self.group.is_main
+        with (open(self.out / LOG_FILE, "a") if main else contextlib.nullcontext()) as log, \
+                tqdm(total=max_steps, initial=self.optimizer.n_steps, desc="train", unit="step", dynamic_ncols=True,
+                     disable=not (self.progress and main)) as bar:
+            for epoch, batch in self._batches(max_steps):
+                report = self.group.mean(self.optimizer.step(_to_device(batch, self.device)))
+                step = self.optimizer.n_steps  # updates done
+                bar.update(1)
+                if log is not None:
+                    log.write(json.dumps({"step": report.pop("step"), "epoch": epoch, **report}) + "\n")
+                    if _every(step, cfg.log_every):
+                        log.flush()
+                        bar.set_postfix(phase=report["phase"], loss_m=f"{report['loss_m']:.4f}", refresh=False)
+                if self.val_loader is not None and (step == max_steps or _every(step, cfg.val_every)):
+                    self._validate(step, bar)
+                if step == max_steps or _every(step, cfg.ckpt_every):
+                    if log is not None:
+                        log.flush()
+                    self._save_checkpoint(step)
+        return self.model
+
+    def _restore(self, resume: bool) -> bool:
+        """Load the folder's last checkpoint (when resuming and there is one) or seed a fresh run; prepare the folder.
+
+        Returns whether a checkpoint was loaded.
+        """
+        path = self.out / CHECKPOINT_DIR / LAST_CHECKPOINT
+        checkpoint = None
+        if resume and path.is_file():
+            self._check_same_run()
+            checkpoint = load_checkpoint(path)
+        self.group.barrier()  # every rank has read the folder before rank 0 changes it
+        if checkpoint is not None:
+            self.model.load_state_dict(checkpoint["model"])
+            self.optimizer.load_state_dict(checkpoint["optimizer"])
+            _set_rng_state(checkpoint["rng"][self.group.rank])
+        else:
+            _seed_everything(_stream_seed(self.config.seed, self.group.rank))  # dropout, random targets
+        if self.group.is_main:
+            self._prepare_folder(checkpoint["step"] if checkpoint is not None else None)
+        return checkpoint is not None
+
+    def _batches(self, max_steps: int) -> Iterator[tuple[int, dict[str, torch.Tensor]]]:
+        """(epoch, batch) for the updates from the optimizer's step count to ``max_steps``.
+
+        The update count fixes the data position: epoch ``step // batches_per_epoch``, and within
+        it the batch ``step % batches_per_epoch``, where the sampler starts.
+        """
+        step = self.optimizer.n_steps
+        while step < max_steps:
+            epoch, offset = divmod(step, self.batches_per_epoch)
+            self.sampler.set_epoch(epoch)
+            self.sampler.start = offset * self.config.batch_size
+            self.loader_generator.manual_seed(self.config.seed + epoch)  # worker seeds: a function of the epoch
+            for batch in itertools.islice(self.loader, max_steps - step):
+                yield epoch, batch
+                step += 1
+
+    @torch.no_grad()
+    def _validate(self, step: int, bar: tqdm) -> None:
+        """Frame-wise loss_m and accuracy over the validation windows (rank 0; no RNG is used)."""
+        self.model.eval()
+        loss, correct, labelled = 0.0, 0, 0
+        for batch in self.val_loader:
+            batch = _to_device(batch, self.device)
+            logits, state = self.model(batch)["logits"], batch["state"]
+            n = int((state != -1).sum())
+            loss += float(masked_cross_entropy(logits, state)) * n
+            correct += int(((logits.argmax(-1) == state) & (state != -1)).sum())
+            labelled += n
+        self.model.train()
+        line = {"step": step, "loss_m": loss / max(labelled, 1), "accuracy": 100.0 * correct / max(labelled, 1)}
+        with open(self.out / VAL_LOG_FILE, "a") as f:
+            f.write(json.dumps(line) + "\n")
+        bar.set_postfix(val_accuracy=f"{line['accuracy']:.1f}", refresh=False)
+
+    # -- files ------------------------------------------------------------------------------------
+
+    def _check_same_run(self) -> None:
+        """Raise unless the folder's run has this run's config (operational fields aside)."""
+        def identity(run: dict) -> dict:
+            return run | {"train": {k: v for k, v in run["train"].items() if k not in OPERATIONAL_FIELDS}}
+
+        stored = identity(json.loads((self.out / CONFIG_FILE).read_text()))
+        current = identity(json.loads(json.dumps(self.resolved.to_dict())))
+        if stored != current:
+            differ = sorted(k for k in stored.keys() | current.keys() if stored.get(k) != current.get(k))
+            raise ValueError(f"{self.out} holds a run with another config (differs in {differ}); "
+                             "use another out_dir or resume=False")
+
+    def _prepare_folder(self, resumed_step: int | None) -> None:
+        """Rank 0: write config.json, then empty the logs (fresh run) or cut them back to the checkpoint."""
+        checkpoints = self.out / CHECKPOINT_DIR
+        checkpoints.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(self.out / CONFIG_FILE, json.dumps(self.resolved.to_dict(), indent=1) + "\n")
+        if resumed_step is None:
+            for old in [*checkpoints.glob("step-*.pt"), checkpoints / LAST_CHECKPOINT]:
+                old.unlink(missing_ok=True)
+            for name in (LOG_FILE, VAL_LOG_FILE):
+                (self.out / name).write_text("")
+            return
+        _truncate_log(self.out / LOG_FILE, lambda line: line["step"] < resumed_step)
+        _truncate_log(self.out / VAL_LOG_FILE, lambda line: line["step"] <= resumed_step)
+
+    def _save_checkpoint(self, step: int) -> None:
+        rng = self.group.gather(_rng_state())  # a collective: every rank takes part
+        if not self.group.is_main:
+            return
+        state = {"format_version": FORMAT_VERSION, "step": step, "world_size": self.group.world_size,
+                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "rng": rng}
+        folder = self.out / CHECKPOINT_DIR
+        _atomic_torch_save(state, folder / LAST_CHECKPOINT)
+        if self.config.keep_checkpoints:
+            _atomic_torch_save(state, folder / f"step-{step:08d}.pt")
+
+
+def _every(step: int, period: int) -> bool:
+    """Whether ``step`` is a multiple of ``period`` (never for period 0)."""
+    return period > 0 and step % period == 0
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _truncate_log(path: Path, keep) -> None:
+    """Keep the JSON lines of ``path`` for which ``keep(line)`` holds (a torn last line is dropped)."""
+    if not path.is_file():
+        path.write_text("")
+        return
+    kept = []
+    for text in path.read_text().splitlines():
+        try:
+            line = json.loads(text)
+        except json.JSONDecodeError:
+            continue
+        if keep(line):
+            kept.append(text + "\n")
+    _atomic_write_text(path, "".join(kept))
+
+
+# ------------------------------------------------------------------ randomness -------------------
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _stream_seed(seed: int, rank: int) -> int:
+    """Seed of a rank's training randomness, derived from the run seed (distinct from the init seed)."""
+    digest = hashlib.sha256(f"stisenet.train:{seed}:{rank}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") % 2**63
+
+
+def _rng_state() -> dict:
+    """This process's RNG states as tensors and primitives (``weights_only``-loadable)."""
+    _, keys, pos, has_gauss, cached_gaussian = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
+                  "cached_gaussian": float(cached_gaussian)},
+        "python": {"version": version, "state": torch.tensor(internal, dtype=torch.int64), "gauss_next": gauss_next},
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"].cpu())
+    if state["cuda"]:
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"].tolist()), p["gauss_next"]))
