@@ -295,11 +295,15 @@ class SutureScript:
         Called after each recorded frame with the frame index (for progress).
     on_tick : callable, optional
         Called after every control tick with the script (to observe the simulation finely).
+    before_frame : callable, optional
+        ``before_frame(scene, frame_index)`` runs before each frame is recorded and rendered (per-frame
+        appearance changes such as camera shake; it must not touch the physics).
     """
 
     def __init__(self, scene: SurgicalScene, task: TaskSpec, seed: int, renderer: Renderer | None = None,
                  on_frame: Callable[[int], None] | None = None,
-                 on_tick: Callable[["SutureScript"], None] | None = None):
+                 on_tick: Callable[["SutureScript"], None] | None = None,
+                 before_frame: Callable[[SurgicalScene, int], None] | None = None):
         self.scene, self.task, self.seed = scene, task, seed
         self.cfg = scene.config
         self.technique = get_technique(task.technique)
@@ -309,7 +313,7 @@ class SutureScript:
         self.ticks_per_frame = int(round(task.control_hz / task.fps))
         self.means = task.mean_durations()
         self.throws = plan_throws(scene, self.technique)
-        self.renderer, self.on_frame, self.on_tick = renderer, on_frame, on_tick
+        self.renderer, self.on_frame, self.on_tick, self.before_frame = renderer, on_frame, on_tick, before_frame
         self.recorder = Recorder(scene)
         self.labels: list[int] = []
         self.needle_poses: list[np.ndarray] = []
@@ -343,6 +347,8 @@ class SutureScript:
             self._capture()
 
     def _capture(self) -> None:
+        if self.before_frame is not None:
+            self.before_frame(self.scene, len(self.labels))
         self.recorder.record(**self._events)
         self.labels.append(state_id(self._state))
         d, b = self.scene.data, self.scene.needle_body
@@ -637,7 +643,9 @@ class TrialResult:
 def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None,
               image_size: tuple[int, int] | None = None, modalities: tuple[str, ...] = ("rgb", "mask", "depth"),
               on_frame: Callable[[int], None] | None = None,
-              on_tick: Callable[[SutureScript], None] | None = None) -> TrialResult:
+              on_tick: Callable[[SutureScript], None] | None = None,
+              after_build: Callable[[SurgicalScene], None] | None = None,
+              before_frame: Callable[[SurgicalScene, int], None] | None = None) -> TrialResult:
     """Generate one trial: run the script, record kinematics, events and labels (and images).
 
     Parameters
@@ -649,6 +657,10 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
         Base scene; the technique's seam direction and the throw count are applied on top.
     image_size : (width, height), optional
         Render every frame at this size; None records no images.
+    after_build : callable, optional
+        ``after_build(scene)`` runs once the scene is compiled and reset (per-episode appearance).
+    before_frame : callable, optional
+        See :class:`SutureScript`.
 
     Returns
     -------
@@ -666,9 +678,12 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     """
     cfg = scene_config_for(task, scene_config)
     scene = SurgicalScene(cfg)
+    if after_build is not None:
+        after_build(scene)
     renderer = Renderer(scene, *image_size, modalities=modalities) if image_size else None
     try:
-        script = SutureScript(scene, task, seed, renderer=renderer, on_frame=on_frame, on_tick=on_tick)
+        script = SutureScript(scene, task, seed, renderer=renderer, on_frame=on_frame, on_tick=on_tick,
+                              before_frame=before_frame)
         script.run()
     finally:
         if renderer is not None:

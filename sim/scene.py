@@ -23,6 +23,8 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
+from sim.appearance import TissueTexture, png_bytes, tissue_texture_image
+
 ASSETS = Path(os.environ.get("STISE_ASSETS", Path(__file__).resolve().parents[1] / "assets"))
 
 PSMS = ("psm_left", "psm_right")
@@ -55,7 +57,8 @@ class SceneConfig:
     tissue_pos: Vec3 = (0.0, 0.0, 0.0)
     tissue_yaw: float = 0.0
     tissue_size: Vec3 = (0.08, 0.06, 0.01)
-    tissue_rgba: tuple[float, float, float, float] = (0.78, 0.40, 0.40, 1.0)
+    tissue_rgba: tuple[float, float, float, float] = (0.95, 0.55, 0.52, 1.0)
+    tissue_texture: TissueTexture | None = TissueTexture()  # None: plain colour
     # Seam and stitches, in the pad frame: the seam runs through the pad centre at seam_angle
     # (0 = along the pad's x axis); throw i enters `bite` to one side and exits `bite` to the other.
     seam_angle: float = 0.0
@@ -73,7 +76,10 @@ class SceneConfig:
     thread_radius: float = 0.0004
     # Camera and rendering.
     camera_fovy_deg: float = 60.0
+    extra_lights: int = 4  # inactive light slots that lighting factors can switch on and place
     max_render_size: int = 1024  # off-screen framebuffer edge; renders up to this size
+    msaa_samples: int = 4        # multisample anti-aliasing of the off-screen buffer (0 = off)
+    mesh_slices: int = 12        # tessellation of capsules/cylinders; llvmpipe's cost grows with it
     # Physics.
     timestep: float = 0.002
 
@@ -86,6 +92,10 @@ class SceneConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"SceneConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.msaa_samples < 0 or self.mesh_slices < 4:
+            raise ValueError("SceneConfig.msaa_samples must be >= 0 and mesh_slices >= 4")
+        if self.extra_lights < 0:
+            raise ValueError(f"SceneConfig.extra_lights must be >= 0, got {self.extra_lights}")
         for name in ("n_throws", "needle_segments", "thread_segments", "max_render_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"SceneConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -172,13 +182,22 @@ def build_mjcf(cfg: SceneConfig) -> mjcf.RootElement:
     root.visual.headlight.diffuse = (0.25, 0.23, 0.22)
     root.visual.headlight.specular = (0.0, 0.0, 0.0)
     root.visual.quality.shadowsize = 0
+    root.visual.quality.offsamples = cfg.msaa_samples
+    root.visual.quality.numslices = cfg.mesh_slices
+    root.visual.quality.numstacks = max(4, cfg.mesh_slices // 2)
     root.statistic.extent = 0.25
     root.statistic.center = (0.0, 0.0, 0.03)
     root.visual.map.znear = 0.01   # x extent = 2.5 mm
     root.visual.map.zfar = 4.0
 
     root.asset.add("material", name="cavity", rgba=(0.28, 0.07, 0.06, 1.0), specular=0.2)
-    root.asset.add("material", name="tissue", rgba=cfg.tissue_rgba, specular=0.35, shininess=0.3)
+    if cfg.tissue_texture is not None:
+        img = mjcf.Asset(png_bytes(tissue_texture_image(cfg.tissue_texture)), ".png")
+        root.asset.add("texture", name="tissue", type="2d", file=img)
+        root.asset.add("material", name="tissue", rgba=cfg.tissue_rgba, specular=0.35, shininess=0.3,
+                       texture="tissue", texrepeat=(1, 1), texuniform=False)
+    else:
+        root.asset.add("material", name="tissue", rgba=cfg.tissue_rgba, specular=0.35, shininess=0.3)
     root.asset.add("material", name="seam", rgba=(0.45, 0.12, 0.12, 1.0), specular=0.2)
     root.asset.add("material", name="marker", rgba=(0.10, 0.16, 0.35, 1.0), specular=0.1)
     root.asset.add("material", name="needle", rgba=(0.80, 0.80, 0.84, 1.0), specular=1.0, shininess=1.0)
@@ -192,6 +211,10 @@ def build_mjcf(cfg: SceneConfig) -> mjcf.RootElement:
 
     _add_tissue(root, cfg)
     _add_needle_and_thread(root, cfg)
+    for i in range(cfg.extra_lights):  # switched on and placed per episode by the lighting factors
+        root.worldbody.add("light", name=f"light_{i}", active=False, type="spot", pos=(0.0, -0.05, 0.25),
+                           dir=(0.0, 0.2, -1.0), cutoff=60, exponent=5, diffuse=(0.5, 0.5, 0.5),
+                           specular=(0.2, 0.2, 0.2), castshadow=False)
 
     for name in ARMS:
         port = getattr(cfg, f"{name}_port")

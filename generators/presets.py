@@ -1,0 +1,34 @@
+"""Shipped dataset presets (``--preset tiny|demo|default``), as plain spec dicts.
+
+- ``tiny``: 64x64, three short episodes (one throw each, one per technique): for tests.
+- ``demo``: what ``make demo`` uses: small images, short sutures, nuisances randomised.
+- ``default``: the paper's setting: 256x256 at 10 Hz, full four-throw sutures, every technique x
+  surgeon twice, every nuisance randomised, leave-one-surgeon-out style split (surgeon_e tests).
+"""
+
+PRESETS: dict[str, dict] = {
+    "tiny": {
+        "name": "tiny",
+        "seed": 0,
+        "trials": {"surgeons": ["surgeon_c"], "per_combination": 1, "n_throws": 1, "duration_scale": 0.2},
+        "image": {"width": 64, "height": 64},
+        "nuisance": {},
+        "splits": {"by": "random", "val": 0.0, "test": 0.0},
+    },
+    "demo": {
+        "name": "demo",
+        "seed": 1,
+        "trials": {"per_combination": 1, "n_throws": 2, "duration_scale": 0.35},
+        "image": {"width": 64, "height": 64},
+        "nuisance": {"*": "random"},
+        "splits": {"by": "surgeon", "val": ["surgeon_d"], "test": ["surgeon_e"]},
+    },
+    "default": {
+        "name": "default",
+        "seed": 2,
+        "trials": {"per_combination": 2, "n_throws": 4, "duration_scale": 1.0},
+        "image": {"width": 256, "height": 256},
+        "nuisance": {"*": "random"},
+        "splits": {"by": "surgeon", "val": ["surgeon_d"], "test": ["surgeon_e"]},
+    },
+}

@@ -1,0 +1,109 @@
+"""One-factor sweeps: the same trials rendered at every level of one nuisance factor.
+
+Every level's dataset has the same episodes (ids, task seeds, so the same trajectories and
+labels); only the swept factor's value differs. Each factor draws from its own random stream,
+so every other nuisance value is bit-identical across levels.
+
+Output::
+
+    OUT/
+      sweep.json          factor(s), levels, and each level's dataset folder (relative)
+      nominal/            the dataset with the factor at its nominal value (unless --no-nominal)
+      <factor>=<level>/   one dataset per level
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from generators.dataset import DatasetSpec, SpecError, write_dataset
+
+
+def _label(value) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "_".join(_label(v) for v in value)
+    return str(value)
+
+
+def _level_spec(spec: DatasetSpec, factor: str | None, value) -> DatasetSpec:
+    d = spec.to_dict()
+    nuis = dict(d.get("nuisance", {}))
+    if factor is not None:
+        nuis[factor] = value
+    d["nuisance"] = nuis
+    return DatasetSpec.from_dict(d)
+
+
+def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, levels: list | None = None,
+              severities: list[int] | None = None, all_factors: bool = False, severity: int | None = None,
+              nominal: bool = True, workers: int = 1, executor: str = "local", progress: bool = True) -> Path:
+    """Generate a sweep; see the module docstring. Every level is validated before anything is written.
+
+    Parameters
+    ----------
+    factor : str
+        The factor to sweep (e.g. ``"light.intensity"``), with `levels` (values) or `severities` (1..5).
+    all_factors : bool
+        Sweep every factor at one `severity` instead (one dataset per factor).
+    nominal : bool
+        Also generate the clean baseline (every swept factor at its nominal value).
+    """
+    from generators import nuisance as nz
+
+    out = Path(out)
+    entries: list[tuple[str, str | None, object]] = []  # (folder, factor, value)
+    if all_factors:
+        if factor is not None or levels or severities:
+            raise SpecError("--all-factors takes --severity only, not --factor/--levels/--severities")
+        if severity is None or not 1 <= severity <= 5:
+            raise SpecError("--all-factors needs --severity between 1 and 5")
+        for name in nz.FACTORS:
+            entries.append((f"{name}=s{severity}", name, {"severity": severity}))
+    else:
+        if factor is None:
+            raise SpecError("give --factor NAME with --levels or --severities, or --all-factors --severity S")
+        if factor not in nz.FACTORS:
+            raise SpecError(f"unknown factor {factor!r}; factors: {', '.join(nz.FACTORS)}")
+        if bool(levels) == bool(severities):
+            raise SpecError("give exactly one of --levels (values) or --severities (1..5)")
+        if levels:
+            nz.validate_levels(factor, levels)
+            entries += [(f"{factor}={_label(v)}", factor, v) for v in levels]
+        else:
+            for s in severities:
+                if not 1 <= int(s) <= 5:
+                    raise SpecError(f"severity {s} out of range: severities are 1..5")
+            entries += [(f"{factor}=s{int(s)}", factor, {"severity": int(s)}) for s in severities]
+    specs = [(folder, name, value, _level_spec(spec, name, value)) for folder, name, value in entries]
+    if nominal:
+        swept = {name for _, name, _ in entries}
+        base = spec.to_dict()
+        base["nuisance"] = {k: v for k, v in base.get("nuisance", {}).items() if k not in swept}
+        specs.insert(0, ("nominal", None, "nominal", DatasetSpec.from_dict(base)))
+
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "factor": "*" if all_factors else factor,
+        "levels": [{"name": name, "value": value, "dataset": folder} for folder, name, value, _ in specs],
+        "base_spec": spec.to_dict(),
+    }
+    tmp = out / ".sweep.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, out / "sweep.json")
+    for folder, _, _, level_spec in specs:
+        write_dataset(level_spec, out / folder, workers=workers, executor=executor, progress=progress)
+    return out
+
+
+def load_sweep(path: str | Path) -> dict:
+    """Read ``sweep.json``; dataset paths are returned absolute."""
+    path = Path(path)
+    manifest = json.loads((path / "sweep.json").read_text())
+    for level in manifest["levels"]:
+        level["dataset"] = str(path / level["dataset"])
+    return manifest
+

@@ -1,0 +1,234 @@
+"""``stise``: one console script, one verb per job.
+
+Every verb has ``--help``, takes a config file (``--config FILE``, JSON) and/or flags (flags win),
+writes its resolved config as JSON next to its output, shows a progress bar on long work, and on
+bad input exits with status 2 and a one-line message (no traceback), writing nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+
+class CliError(Exception):
+    """Bad input: reported as one line, exit status 2."""
+
+
+def _load_config(path: str | None) -> dict:
+    if path is None:
+        return {}
+    p = Path(path)
+    if not p.exists():
+        raise CliError(f"config file {p} not found")
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise CliError(f"{p} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    if not isinstance(d, dict):
+        raise CliError(f"{p} must hold a JSON object")
+    return d
+
+
+def write_resolved(out_dir: Path, verb: str, config: dict) -> Path:
+    """Write the verb's resolved config as ``<out_dir>/<verb>.config.json`` (atomically)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{verb}.config.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(config, indent=1, sort_keys=True))
+    tmp.replace(path)
+    return path
+
+
+# -- verbs -----------------------------------------------------------------------------------------
+
+def _add_generate(sub) -> None:
+    p = sub.add_parser("generate", help="generate a dataset (format version 1)",
+                       description="Generate a dataset from a spec (JSON) and/or a preset. Rerunning the same "
+                                   "command finishes an interrupted run; finished episodes are skipped.")
+    p.add_argument("--config", help="dataset spec (JSON); merged over --preset")
+    p.add_argument("--preset", choices=["tiny", "demo", "default"], help="start from a shipped spec")
+    p.add_argument("--out", required=True, help="dataset folder to create or finish")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local")
+    p.add_argument("--ray-address", help="address of a running Ray cluster (default: start a local one)")
+    p.add_argument("--seed", type=int, help="override the spec's seed")
+    p.add_argument("--episodes-per-combination", type=int, dest="per_combination",
+                   help="override trials.per_combination")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_generate)
+
+
+def _generate(args) -> int:
+    from generators.dataset import load_spec, write_dataset
+
+    overrides: dict = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.per_combination is not None:
+        overrides["trials"] = {"per_combination": args.per_combination}
+    if args.config is None and args.preset is None:
+        raise CliError("give a spec with --config FILE or --preset tiny|demo|default")
+    spec = load_spec(args.config, args.preset, overrides)
+    out = write_dataset(spec, args.out, workers=args.workers, executor=args.executor,
+                        ray_address=args.ray_address, progress=not args.no_progress)
+    write_resolved(out, "generate", {"spec": spec.to_dict(), "workers": args.workers, "executor": args.executor})
+    print(f"dataset: {out}")
+    return 0
+
+
+def _add_preview(sub) -> None:
+    p = sub.add_parser("preview", help="generate one trial and write an image strip and a video of it",
+                       description="Run the scripted surgeon once and write a one-episode dataset, "
+                                   "strip.png (annotated frames) and preview.mp4 into --out.")
+    p.add_argument("--out", required=True, help="folder for the trial and its previews")
+    p.add_argument("--config", help="dataset spec (JSON) to take scene/nuisance/image settings from")
+    p.add_argument("--technique", default="left_to_right")
+    p.add_argument("--surgeon", default="surgeon_c")
+    p.add_argument("--throws", type=int, default=1)
+    p.add_argument("--duration-scale", type=float, default=0.5, help="scale of the paper's state durations")
+    p.add_argument("--size", type=int, default=128, help="image edge in pixels")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_preview)
+
+
+def _preview(args) -> int:
+    from generators.dataset import load_spec, write_dataset
+    from generators.preview import image_strip, video
+    from stisenet.data import open_dataset
+
+    overrides = {"name": "preview", "seed": args.seed,
+                 "trials": {"techniques": [args.technique], "surgeons": [args.surgeon], "per_combination": 1,
+                            "n_throws": args.throws, "duration_scale": args.duration_scale},
+                 "image": {"width": args.size, "height": args.size},
+                 "splits": {"by": "random", "val": 0.0, "test": 0.0}}
+    spec = load_spec(args.config, None if args.config else "tiny", overrides)
+    out = Path(args.out)
+    write_dataset(spec, out / "dataset", progress=False)
+    ds = open_dataset(out / "dataset")
+    g = ds.arrays(ds.ids[0])
+    arrays = {k: g[k][:] for k in ("rgb", "state", "time", "events")}
+    names = ds.header["event_names"]
+    strip = image_strip(arrays, out / "strip.png", n=12, columns=6, event_names=names)
+    mp4 = video(arrays, out / "preview.mp4", fps=spec.trials.fps, event_names=names)
+    write_resolved(out, "preview", {"spec": spec.to_dict()})
+    print(f"trial:  {ds.episode_dir(ds.ids[0])}\nstrip:  {strip}\nvideo:  {mp4}")
+    return 0
+
+
+def _parse_list(text: str | None, kind=float) -> list | None:
+    if text is None:
+        return None
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"could not read {text!r} as a comma-separated list of {kind.__name__}s") from None
+
+
+def _add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="render the same trials at every level of one nuisance factor",
+                       description="One dataset per level of a factor (same episodes, same trajectories; every "
+                                   "other nuisance value bit-identical), plus a nominal baseline, and sweep.json.")
+    p.add_argument("--config", help="dataset spec (JSON); merged over --preset")
+    p.add_argument("--preset", choices=["tiny", "demo", "default"])
+    p.add_argument("--out", required=True)
+    p.add_argument("--factor", help="factor to sweep, e.g. light.intensity")
+    p.add_argument("--levels", help="comma-separated factor values")
+    p.add_argument("--severities", help="comma-separated severities 1..5")
+    p.add_argument("--all-factors", action="store_true", help="every factor at --severity")
+    p.add_argument("--severity", type=int)
+    p.add_argument("--no-nominal", action="store_true", help="skip the nominal baseline dataset")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--executor", choices=["local", "ray"], default="local")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_sweep)
+
+
+def _sweep(args) -> int:
+    from generators.dataset import load_spec
+    from generators.sweep import run_sweep
+
+    if args.config is None and args.preset is None:
+        raise CliError("give a spec with --config FILE or --preset tiny|demo|default")
+    spec = load_spec(args.config, args.preset)
+    out = run_sweep(spec, args.out, factor=args.factor, levels=_parse_list(args.levels),
+                    severities=_parse_list(args.severities, int), all_factors=args.all_factors,
+                    severity=args.severity, nominal=not args.no_nominal, workers=args.workers,
+                    executor=args.executor, progress=not args.no_progress)
+    write_resolved(Path(out), "sweep", {k: v for k, v in vars(args).items() if k != "func"})
+    print(f"sweep: {out}/sweep.json")
+    return 0
+
+
+def _add_view(sub) -> None:
+    p = sub.add_parser("view", help="a Rerun recording of one episode",
+                       description="Log an episode (RGB, mask, depth, kinematics, events, state, camera pose, "
+                                   "tooltip paths) to Rerun: save an .rrd (default EPISODE/episode.rrd) or --spawn a viewer.")
+    p.add_argument("episode", help="episode folder, DATASET/episodes/<id>")
+    p.add_argument("--out", help="recording file (.rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer (needs a display)")
+    p.set_defaults(func=_view)
+
+
+def _view(args) -> int:
+    from generators.view import log_episode
+
+    if args.out is not None and not args.out.endswith(".rrd"):
+        raise CliError(f"--out {args.out}: a Rerun recording is written as FILE.rrd")
+    path = log_episode(args.episode, args.out, spawn=args.spawn)
+    if path is not None:
+        print(f"recording: {path}  (open it with: rerun {path})")
+    return 0
+
+
+def _add_export(sub) -> None:
+    p = sub.add_parser("export", help="export episodes to other formats")
+    what = p.add_subparsers(dest="what", required=True, metavar="FORMAT")
+    v = what.add_parser("video", help="an MP4 of one episode with the state overlaid")
+    v.add_argument("episode", help="episode folder, DATASET/episodes/<id>")
+    v.add_argument("--out", required=True, help="video file (.mp4)")
+    v.set_defaults(func=_export_video)
+
+
+def _export_video(args) -> int:
+    from generators.view import export_video
+
+    if not args.out.endswith(".mp4"):
+        raise CliError(f"--out {args.out}: the video is written as FILE.mp4")
+    print(f"video: {export_video(args.episode, args.out)}")
+    return 0
+
+
+VERBS = (_add_generate, _add_sweep, _add_view, _add_export, _add_preview)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="stise", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--version", action="version", version="stise 0.1.0")
+    sub = ap.add_subparsers(dest="verb", required=True, metavar="VERB")
+    for add in VERBS:
+        add(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, ValueError, FileNotFoundError, PermissionError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"stise {args.verb}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"stise {args.verb}: interrupted; rerun the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

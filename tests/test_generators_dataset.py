@@ -1,0 +1,192 @@
+"""Dataset generation: format, reader, determinism, kill-and-resume, Ray, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from generators.dataset import SCHEMA, load_spec, plan_episodes, write_dataset
+from stisebench.cli import main
+from stisenet.data import DatasetError, open_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def arrays_of(root: Path) -> dict[str, dict[str, np.ndarray]]:
+    ds = open_dataset(root)
+    return {eid: {k: ds.arrays(eid)[k][:] for k in ds.arrays(eid).array_keys()} for eid in ds.ids}
+
+
+def assert_same_dataset(a: Path, b: Path) -> None:
+    xa, xb = arrays_of(a), arrays_of(b)
+    assert sorted(xa) == sorted(xb)
+    for eid in xa:
+        assert sorted(xa[eid]) == sorted(xb[eid])
+        for key in xa[eid]:
+            assert xa[eid][key].tobytes() == xb[eid][key].tobytes(), (eid, key)
+    assert (a / "index.jsonl").read_text() == (b / "index.jsonl").read_text()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    write_dataset(load_spec(preset="tiny"), out, progress=False)
+    return out
+
+
+def test_layout_schema_and_reader(tiny):
+    header = json.loads((tiny / "dataset.json").read_text())
+    assert header["format_version"] == 1
+    assert len(header["kinematics_columns"]) > 38 and header["event_names"] == ["camera_follow", "clutch"]
+    assert len(header["state_names"]) == 11 and header["mask_classes"]["5"] == "thread"
+    index = [json.loads(l) for l in (tiny / "index.jsonl").read_text().splitlines()]
+    assert [r["id"] for r in index] == ["ep00000", "ep00001", "ep00002"]
+    assert {r["technique"] for r in index} == {"left_to_right", "right_to_left", "vertical_back_and_forth"}
+    assert all(k in index[0] for k in ("split", "surgeon", "seed", "n_frames"))
+    ds = open_dataset(tiny)
+    assert len(ds) == 3
+    for rec, trial in zip(index, ds):
+        g = ds.arrays(trial.id)
+        T = rec["n_frames"]
+        for key, s in SCHEMA.items():
+            assert g[key].dtype == np.dtype(s["dtype"]), key
+            assert g[key].shape[0] == T, key
+        assert g["rgb"].shape == (T, 64, 64, 3)
+        assert trial.kinematics.shape == (T, len(header["kinematics_columns"]))
+        assert trial.rgb.shape == (T, 64, 64, 3) and trial.mask.shape == (T, 64, 64)
+        assert trial.meta["technique"] == rec["technique"] and trial.meta["fps"] == 10.0
+        meta = json.loads((tiny / "episodes" / trial.id / "meta.json").read_text())
+        assert meta["seed"] == rec["seed"] and meta["segments"]
+
+
+def test_filters(tiny):
+    assert open_dataset(tiny, where={"technique": "right_to_left"}).ids == ["ep00001"]
+    assert len(open_dataset(tiny, where={"technique": ["right_to_left", "left_to_right"]})) == 2
+    assert len(open_dataset(tiny, split="train")) == 3 and len(open_dataset(tiny, split="test")) == 0
+    with pytest.raises(DatasetError, match="unknown index field"):
+        open_dataset(tiny, where={"colour": "red"})
+
+
+def test_tooltips_project_onto_their_masks_in_stored_episodes(tiny):
+    ds = open_dataset(tiny)
+    cols = ds.header["kinematics_columns"]
+    hits = checked = 0
+    for eid in ds.ids:
+        g = ds.arrays(eid)
+        kin, K, T, mask = g["kinematics"][:], g["camera_K"][:], g["camera_T_world"][:], g["mask"][:]
+        for arm, cls in (("psm_left", 2), ("psm_right", 3)):
+            p = kin[:, [cols.index(f"{arm}.pos_{c}") for c in "xyz"]].astype(np.float64)
+            pc = np.einsum("tij,tj->ti", T[:, :3, :3], p) + T[:, :3, 3]
+            uv = np.einsum("tij,tj->ti", K, pc)[:, :2] / pc[:, 2:3]
+            for t in range(0, len(p), 3):
+                u, v = np.round(uv[t]).astype(int)
+                if 3 <= u < 61 and 3 <= v < 61:
+                    checked += 1
+                    hits += bool(np.any(mask[t, v - 3:v + 4, u - 3:u + 4] == cls))
+    assert checked > 20 and hits / checked > 0.9  # the rest are occluded (e.g. behind the other tool)
+
+
+def test_same_spec_same_arrays(tiny, tmp_path):
+    again = tmp_path / "again"
+    write_dataset(load_spec(preset="tiny"), again, progress=False)
+    assert_same_dataset(tiny, again)
+
+
+def test_rerun_skips_finished_episodes(tiny):
+    before = (tiny / "episodes" / "ep00000" / "meta.json").stat().st_mtime_ns
+    write_dataset(load_spec(preset="tiny"), tiny, progress=False)
+    assert (tiny / "episodes" / "ep00000" / "meta.json").stat().st_mtime_ns == before
+
+
+def _generate_cmd(out: Path, workers: int) -> list[str]:
+    return [sys.executable, "-m", "stisebench.cli", "generate", "--preset", "tiny", "--out", str(out),
+            "--episodes-per-combination", "2", "--workers", str(workers), "--no-progress"]
+
+
+def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    whole, broken = tmp_path / "whole", tmp_path / "broken"
+    subprocess.run(_generate_cmd(whole, 2), check=True, env=env, cwd=REPO)
+    proc = subprocess.Popen(_generate_cmd(broken, 2), env=env, cwd=REPO, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill as soon as the first episode is finished
+        eps = broken / "episodes"
+        if eps.exists() and any(not d.name.startswith(".") for d in eps.iterdir()):
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    listed = [json.loads(l)["id"] for l in (broken / "index.jsonl").read_text().splitlines()]
+    for eid in listed:  # nothing half-written is ever listed
+        assert (broken / "episodes" / eid / "meta.json").exists()
+    n_done = len([d for d in (broken / "episodes").iterdir() if not d.name.startswith(".")])
+    assert n_done < 6, "the kill came too late to interrupt anything"
+    subprocess.run(_generate_cmd(broken, 2), check=True, env=env, cwd=REPO)
+    assert not [d for d in (broken / "episodes").iterdir() if d.name.startswith(".tmp-")]
+    assert_same_dataset(whole, broken)
+
+
+def test_ray_executor_gives_the_same_dataset(tiny, tmp_path):
+    out = tmp_path / "ray"
+    write_dataset(load_spec(preset="tiny"), out, workers=2, executor="ray", progress=False)
+    assert_same_dataset(tiny, out)
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"nuisance": {"light.flicker": "random"}}, "light.flicker"),
+    ({"nuisance": {"light.intensity": {"severity": 6}}}, "severity"),
+    ({"image": {"width": -64}}, "positive"),
+    ({"trials": {"n_throws": 0}}, "n_throws"),
+    ({"trails": {}}, "unknown key"),
+])
+def test_bad_specs_are_one_line_errors_and_write_nothing(tmp_path, capsys, spec, message):
+    cfg = tmp_path / "spec.json"
+    cfg.write_text(json.dumps(spec))
+    out = tmp_path / "out"
+    assert main(["generate", "--preset", "tiny", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_unwritable_output_is_refused(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["generate", "--preset", "tiny", "--out", str(blocker / "sub"), "--no-progress"]) == 2
+    assert "not writable" in capsys.readouterr().err
+    assert not (blocker / "sub").exists() and blocker.read_text() == "x"
+
+
+def test_reader_errors_are_clear(tiny, tmp_path):
+    with pytest.raises(DatasetError, match="not found"):
+        open_dataset(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no dataset.json"):
+        open_dataset(tmp_path / "empty")
+    bad = tmp_path / "v2"
+    bad.mkdir()
+    (bad / "dataset.json").write_text(json.dumps({"format_version": 2}))
+    with pytest.raises(DatasetError, match="format version 2"):
+        open_dataset(bad)
+    (bad / "dataset.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="corrupt"):
+        open_dataset(bad)
+    broken = tmp_path / "broken"
+    import shutil
+    shutil.copytree(tiny, broken)
+    shutil.rmtree(broken / "episodes" / "ep00001")
+    with pytest.raises(DatasetError, match="ep00001"):
+        open_dataset(broken)
+
+
+def test_splits_by_surgeon_hold_out_whole_surgeons():
+    spec = load_spec(preset="demo")
+    plans = plan_episodes(spec)
+    for p in plans:
+        assert p.split == {"surgeon_d": "val", "surgeon_e": "test"}.get(p.surgeon, "train")
