@@ -8,7 +8,6 @@ bad input exits with status 2 and a one-line message (no traceback), writing not
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -16,33 +15,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
 
-class CliError(Exception):
-    """Bad input: reported as one line, exit status 2."""
-
-
-def _load_config(path: str | None) -> dict:
-    if path is None:
-        return {}
-    p = Path(path)
-    if not p.exists():
-        raise CliError(f"config file {p} not found")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise CliError(f"{p} is not valid JSON (line {e.lineno}: {e.msg})") from None
-    if not isinstance(d, dict):
-        raise CliError(f"{p} must hold a JSON object")
-    return d
-
-
-def write_resolved(out_dir: Path, verb: str, config: dict) -> Path:
-    """Write the verb's resolved config as ``<out_dir>/<verb>.config.json`` (atomically)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{verb}.config.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(config, indent=1, sort_keys=True))
-    tmp.replace(path)
-    return path
+from stisebench.common import CliError, parse_list, write_resolved  # noqa: E402
 
 
 # -- verbs -----------------------------------------------------------------------------------------
@@ -121,15 +94,6 @@ def _preview(args) -> int:
     return 0
 
 
-def _parse_list(text: str | None, kind=float) -> list | None:
-    if text is None:
-        return None
-    try:
-        return [kind(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise CliError(f"could not read {text!r} as a comma-separated list of {kind.__name__}s") from None
-
-
 def _add_sweep(sub) -> None:
     p = sub.add_parser("sweep", help="render the same trials at every level of one nuisance factor",
                        description="One dataset per level of a factor (same episodes, same trajectories; every "
@@ -156,8 +120,8 @@ def _sweep(args) -> int:
     if args.config is None and args.preset is None:
         raise CliError("give a spec with --config FILE or --preset tiny|demo|default")
     spec = load_spec(args.config, args.preset)
-    out = run_sweep(spec, args.out, factor=args.factor, levels=_parse_list(args.levels),
-                    severities=_parse_list(args.severities, int), all_factors=args.all_factors,
+    out = run_sweep(spec, args.out, factor=args.factor, levels=parse_list(args.levels),
+                    severities=parse_list(args.severities, int), all_factors=args.all_factors,
                     severity=args.severity, nominal=not args.no_nominal, workers=args.workers,
                     executor=args.executor, progress=not args.no_progress)
     write_resolved(Path(out), "sweep", {k: v for k, v in vars(args).items() if k != "func"})
