@@ -2,8 +2,9 @@
 
 ``open_dataset(uri)`` accepts
 
-- a StiseBench dataset folder (format version 1, written by ``stise generate``), and
-- ``jigsaws:PATH``, a JIGSAWS task folder such as ``.../Suturing``.
+- a StiseBench dataset folder (format version 1, written by ``stise generate``),
+- ``jigsaws:PATH``, a JIGSAWS task folder such as ``.../Suturing``, and
+- ``generic:PATH``, a private dataset in the plain CSV layout of :mod:`stisenet.generic`.
 
 Per-frame arrays (kinematics, states, events) are read when the trial is opened; images
 (``rgb``, ``mask``) and the other zarr arrays are read lazily, on access.
@@ -119,7 +120,7 @@ def open_dataset(uri: str | Path, *, split: str | Sequence[str] | None = None,
     Parameters
     ----------
     uri : str or Path
-        A dataset folder of ours, or ``jigsaws:PATH``.
+        A dataset folder of ours, ``jigsaws:PATH`` or ``generic:PATH``.
     split : str or list of str, optional
         Keep only episodes of these splits (``train``, ``val``, ``test``).
     where : dict, optional
@@ -137,7 +138,13 @@ def open_dataset(uri: str | Path, *, split: str | Sequence[str] | None = None,
         from stisenet.jigsaws import read_jigsaws
 
         trials = read_jigsaws(uri[len("jigsaws:"):])
-        return _filter_trials(trials, split, where)
+        if split is not None:
+            raise DatasetError("JIGSAWS has no stored splits; use eval.protocols (e.g. leave_one_surgeon_out)")
+        return _filter_trials(trials, None, where)
+    if uri.startswith("generic:"):
+        from stisenet.generic import read_generic
+
+        return _filter_trials(read_generic(uri[len("generic:"):]), split, where)
     root = Path(uri)
     if not root.exists():
         raise DatasetError(f"dataset {root} not found; generate one with `stise generate --out {root}`")
@@ -178,7 +185,8 @@ def _select(index: list[dict], split, where) -> list[dict]:
 
 def _filter_trials(trials: list[Trial], split, where) -> list[Trial]:
     if split is not None:
-        raise DatasetError("JIGSAWS has no stored splits; use eval.protocols (e.g. leave_one_surgeon_out)")
+        splits = [split] if isinstance(split, str) else list(split)
+        trials = [t for t in trials if t.meta.get("split") in splits]
     for key, wanted in (where or {}).items():
         trials = [t for t in trials if _matches(t.meta.get(key), wanted)]
     return trials
