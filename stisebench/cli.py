@@ -157,6 +157,9 @@ def _add_export(sub) -> None:
     v.add_argument("episode", help="episode folder, DATASET/episodes/<id>")
     v.add_argument("--out", required=True, help="video file (.mp4)")
     v.set_defaults(func=_export_video)
+    from stisebench.verbs_export import add_export_jigsaws
+
+    add_export_jigsaws(what)
 
 
 def _export_video(args) -> int:
@@ -168,14 +171,22 @@ def _export_video(args) -> int:
     return 0
 
 
-VERBS = (_add_generate, _add_sweep, _add_view, _add_export, _add_preview)
+def _verbs():
+    from stisebench.verbs_demo import add_demo
+    from stisebench.verbs_eval import add_cluster, add_report, add_robustness
+    from stisebench.verbs_evaluate import add_evaluate
+    from stisebench.verbs_train import add_train
+
+    # DESIGN.md's order, then the extra preview
+    return (_add_generate, _add_sweep, _add_view, _add_export, add_cluster, add_train, add_evaluate,
+            add_robustness, add_report, add_demo, _add_preview)
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="stise", description=__doc__.split("\n\n")[0])
     ap.add_argument("--version", action="version", version="stise 0.1.0")
     sub = ap.add_subparsers(dest="verb", required=True, metavar="VERB")
-    for add in VERBS:
+    for add in _verbs():
         add(sub)
     return ap
 

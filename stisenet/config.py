@@ -9,7 +9,9 @@ defaults here for those are ours (see the field comments).
 from dataclasses import asdict, dataclass, fields
 
 MODALITIES = ("vis", "kin", "evt")
-VARIANTS = ("stisenet", "no", "na")  # full model / nuisance only (no D) / non-adversarial (no P2)
+# full model / nuisance only (no D) / non-adversarial (no P2) / kinematics-only baselines (stisenet.baselines)
+VARIANTS = ("stisenet", "no", "na", "lstm", "tcn")
+ADVERSARIAL = ("stisenet", "no")  # the variants with a P2 side
 
 
 @dataclass
@@ -73,6 +75,8 @@ class StiseNetConfig:
             _fail("in_channels", f"is {self.in_channels!r}", "use 4 (RGB + mask) or 3 (RGB only)")
         if self.variant not in VARIANTS:
             _fail("variant", f"is {self.variant!r}", f"use one of {VARIANTS}")
+        if self.variant in ("lstm", "tcn") and self.modalities != ("kin",):
+            _fail("modalities", f"is {self.modalities!r} with the {self.variant} baseline", "use ('kin',)")
         if not isinstance(self.causal, bool):
             _fail("causal", f"is {self.causal!r}", "use True (forward-only) or False (bidirectional)")
         if self.variant == "stisenet" and self.n_techniques < 2:

@@ -19,7 +19,7 @@ would reward extractors that make H trivial to rebuild instead of informative.
 import torch
 import torch.nn.functional as F
 
-from stisenet.config import StiseNetConfig
+from stisenet.config import ADVERSARIAL, StiseNetConfig
 
 
 def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -70,7 +70,7 @@ def stisenet_losses(
         ``loss_p1`` is P1's objective, ``loss_p2`` P2's.
     """
     terms = {"loss_m": masked_cross_entropy(out["logits"], batch["state"])}
-    if config.variant == "na":
+    if config.variant not in ADVERSARIAL:  # "na" and the baselines: L_M only
         terms["loss_p1"] = config.alpha * terms["loss_m"]
         return terms
     e1, e2 = out["e1"], out["e2"]

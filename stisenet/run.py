@@ -40,6 +40,7 @@ from stisenet.train import (
     LAST_CHECKPOINT,
     TrainConfig,
     VisualFeatureStiseNet,
+    build_model,
     load_checkpoint,
 )
 from stisenet.trial import Trial
@@ -53,7 +54,7 @@ class RunModel(nn.Module):
 
     Parameters
     ----------
-    model : VisualFeatureStiseNet
+    model : VisualFeatureStiseNet or stisenet.baselines.Baseline
         The trained network.
     spec : InputSpec
         How trials become its inputs (fps, kinematic features and their normaliser, images).
@@ -68,7 +69,7 @@ class RunModel(nn.Module):
         The event columns the model reads (empty without ``"evt"``).
     """
 
-    def __init__(self, model: VisualFeatureStiseNet, spec: InputSpec, run_config: dict):
+    def __init__(self, model: nn.Module, spec: InputSpec, run_config: dict):
         super().__init__()
         self.model, self.spec, self.run_config = model, spec, run_config
         self.state_names = list(run_config["state_names"])
@@ -94,8 +95,55 @@ class RunModel(nn.Module):
         torch.Tensor
             (trial.n_frames, C) float32 logits on the model's device.
         """
+        return self.trial_outputs(trial, ("logits",), batch_size=batch_size)["logits"]
+
+    def predict_trial(self, trial: Trial, *, batch_size: int = 64) -> np.ndarray:
+        """Predicted state id of every frame of a trial, at its own frame rate: (trial.n_frames,) int64."""
+        return self.trial_logits(trial, batch_size=batch_size).argmax(-1).cpu().numpy().astype(np.int64)
+
+    @torch.no_grad()
+    def trial_outputs(self, trial: Trial, keys: tuple[str, ...] = ("logits", "e1", "e2"), *,
+                      batch_size: int = 64, model_rate: bool = False) -> dict[str, torch.Tensor]:
+        """Per-frame tensors of StiseNet's output dict (``logits``, ``e1``, ``e2``, ``H`` ...) for a whole trial.
+
+        Each model frame is read from one window (see the module notes): for a causal model the
+        window ending at it, for a non-causal one the window centred on it; every output is taken
+        at that frame's position in its window.
+
+        Parameters
+        ----------
+        trial : Trial
+            A trial with the run's kinematic layout, events and images as the model needs.
+        keys : tuple of str
+            Entries of the model's output dict to return; variant "na" has no ``e1``/``e2``.
+        batch_size : int
+            Windows (and, for images, frames) per forward pass.
+        model_rate : bool
+            Return one row per model frame (the trial resampled to ``spec.fps``) instead of one
+            per frame of the trial.
+
+        Returns
+        -------
+        dict of str to torch.Tensor
+            ``key -> (n, D_key)`` float32 on the model's device; n is ``trial.n_frames``, or the
+            number of model frames with ``model_rate``.
+
+        Raises
+        ------
+        ValueError
+            If the trial has no frames or the model does not produce one of ``keys``.
+        """
         if trial.n_frames == 0:
             raise ValueError(f"trial {trial.id!r} has no frames")
+        produced = {"logits", "H"}  # every model gives these; StiseNet variants with E also the codes
+        if getattr(self.model, "E", None) is not None:
+            produced |= {"e1", "e2", "recon", "f1", "f2"}
+        if getattr(self.model, "D", None) is not None:
+            produced.add("d_logits")
+        unknown = [k for k in keys if k not in produced]
+        if unknown:
+            raise ValueError(f"a {self.model.config.variant!r} model has no output {unknown}; "
+                             f"it gives {sorted(produced)}")
         device = next(self.parameters()).device
         seq = self.spec.encode(trial, images=False)
         inputs = {k: torch.from_numpy(seq[k]).to(device) for k in ("kin", "evt") if k in seq}
@@ -108,16 +156,14 @@ class RunModel(nn.Module):
         offset = length - 1 if self.model.config.causal else length // 2
         starts = np.clip(np.arange(n) - offset, 0, n - length)  # window start of every model frame
         windows = np.unique(starts)
-        logits = torch.cat([
-            self({k: torch.stack([v[s:s + length] for s in chunk]) for k, v in inputs.items()})
-            for chunk in (windows[i:i + batch_size] for i in range(0, len(windows), batch_size))
-        ])  # (n_windows, length, C)
-        at_model_rate = logits[np.searchsorted(windows, starts), np.arange(n) - starts]  # (n, C)
-        return at_model_rate[model_frame_of(trial.n_frames, trial.meta["fps"], self.spec.fps)]
-
-    def predict_trial(self, trial: Trial, *, batch_size: int = 64) -> np.ndarray:
-        """Predicted state id of every frame of a trial, at its own frame rate: (trial.n_frames,) int64."""
-        return self.trial_logits(trial, batch_size=batch_size).argmax(-1).cpu().numpy().astype(np.int64)
+        chunks = [self.model({k: torch.stack([v[s:s + length] for s in chunk]) for k, v in inputs.items()})
+                  for chunk in (windows[i:i + batch_size] for i in range(0, len(windows), batch_size))]
+        rows = np.searchsorted(windows, starts), np.arange(n) - starts
+        out = {k: torch.cat([c[k] for c in chunks])[rows] for k in keys}  # (n, D) at the model rate
+        if model_rate:
+            return out
+        frame = model_frame_of(trial.n_frames, trial.meta["fps"], self.spec.fps)
+        return {k: v[frame] for k, v in out.items()}
 
 
 def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
@@ -143,7 +189,7 @@ def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
     if not config_file.is_file():
         raise FileNotFoundError(f"{run_dir} is not a training run: it has no {CONFIG_FILE}")
     run_config = json.loads(config_file.read_text())
-    model = VisualFeatureStiseNet(TrainConfig.from_dict(run_config["train"]).model)
+    model = build_model(TrainConfig.from_dict(run_config["train"]).model)
     model.load_state_dict(load_checkpoint(checkpoint or run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT)["model"])
     run = RunModel(model, InputSpec.from_dict(run_config["inputs"]), run_config).to(device)
     run.requires_grad_(False)

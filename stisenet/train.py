@@ -246,6 +246,14 @@ class VisualFeatureStiseNet(StiseNet):
         return torch.cat(parts, dim=-1)  # (B, T, h_dim)
 
 
+def build_model(config: StiseNetConfig) -> nn.Module:
+    """The network of a config: :class:`VisualFeatureStiseNet` for StiseNet and its ablations, a
+    :class:`~stisenet.baselines.Baseline` for the kinematics-only ``lstm`` and ``tcn``."""
+    from stisenet.baselines import BASELINES, Baseline
+
+    return Baseline(config) if config.variant in BASELINES else VisualFeatureStiseNet(config)
+
+
 def train(config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial] | None,
           out_dir: str | Path, *, max_steps: int, device: str | torch.device = "cpu", resume: bool = True,
           progress: bool = True) -> VisualFeatureStiseNet:
@@ -492,7 +500,7 @@ class _Trainer:
         self.device = group.device
 
         _seed_everything(cfg.seed)  # model initialisation: the same on every rank
-        self.model = VisualFeatureStiseNet(cfg.model).to(self.device)
+        self.model = build_model(cfg.model).to(self.device)
         if cfg.unet_init is not None:
             unet = UNet(3, len(PAPER_CLASSES), cfg.model.vis_width, cfg.model.vis_depth)
             unet.load_state_dict(torch.load(cfg.unet_init, map_location="cpu", weights_only=True))
@@ -516,7 +524,10 @@ class _Trainer:
         if val_trials and group.is_main:
             val_set = WindowDataset(val_trials, self.resolved.spec, t_obs=m.t_obs, stride=cfg.stride,
                                     techniques=self.resolved.techniques(val_trials), visual_features=visual_features)
-            self.val_loader = DataLoader(val_set, cfg.batch_size, num_workers=cfg.num_workers, pin_memory=pin)
+            # its own generator: a DataLoader without one draws its iterator's base seed from the global
+            # torch RNG, so each validation would shift the training randomness (dropout, random targets)
+            self.val_loader = DataLoader(val_set, cfg.batch_size, num_workers=cfg.num_workers, pin_memory=pin,
+                                         generator=torch.Generator().manual_seed(0))
         stepper = self.model if group.world_size == 1 else _DistributedStiseNet(self.model, self.device)
         self.optimizer = ScheduledAdversarialOptimizer(stepper)
 

@@ -1,0 +1,146 @@
+"""Train and score a list of models under an evaluation protocol: the paper's Tables III/IV.
+
+For every split of the protocol (``eval.protocols``), every model (``stisenet``, ``no``, ``na``
+and the kinematics-only baselines ``lstm`` and ``tcn``) and every setting (causal, non-causal),
+one model is trained on the split's training trials with the same budget (``max_steps`` updates,
+same batch size and seed) and scored on its test trials. Metrics are computed per test trial
+(frame accuracy, segmental edit score, F1@{10,25,50}; ``eval.metrics``), averaged over the
+trials of a split, then averaged over splits (mean and standard deviation across splits).
+
+Output folder::
+
+    OUT/
+      results.json           {"protocol", "splits", "models", "tables": [{"setting", "rows": [...]}]}
+      results.md             the same tables in Markdown
+      runs/<split>/<model>-<setting>/   each training run (resumable) and its scores.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from eval.metrics import score_trials
+from eval.protocols import Split, held_out_nuisance, held_out_technique, k_fold, leave_one_surgeon_out
+
+MODELS = ("stisenet", "no", "na", "lstm", "tcn")
+SETTINGS = {"non-causal": False, "causal": True}
+METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
+PROTOCOLS = ("louo", "kfold", "held_out_technique", "held_out_nuisance")
+
+
+def make_splits(trials, protocol: str, *, k: int = 5, seed: int = 0, factor: str | None = None,
+                test_range: tuple[float, float] | None = None) -> list[Split]:
+    """The splits of `protocol` over `trials` (see :mod:`eval.protocols`)."""
+    if protocol == "louo":
+        return leave_one_surgeon_out(trials)
+    if protocol == "kfold":
+        return k_fold(trials, k, seed)
+    if protocol == "held_out_technique":
+        return held_out_technique(trials)
+    if protocol == "held_out_nuisance":
+        if factor is None or test_range is None:
+            raise ValueError("held_out_nuisance needs a factor key and a test range [low, high]")
+        return [held_out_nuisance(trials, factor, *test_range, train_inside=False)]
+    raise ValueError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
+
+
+def model_config(base, model: str, causal: bool, has_events: bool):
+    """The TrainConfig of one table row: the base config with the row's variant, setting and inputs."""
+    m = base.model
+    modalities = ("kin",) if model in ("lstm", "tcn") else tuple(x for x in m.modalities
+                                                                  if x != "evt" or has_events)
+    return replace(base, model=replace(m, variant=model, causal=causal, modalities=modalities))
+
+
+def _score_run(run_dir: Path, test_trials) -> dict:
+    from stisenet.run import load_run
+
+    cache = run_dir / "scores.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    model = load_run(run_dir)
+    preds = [model.predict_trial(t) for t in test_trials]
+    scores = score_trials(preds, [t.state for t in test_trials])
+    scores["n_trials"] = len(test_trials)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps(scores, indent=1))
+    os.replace(tmp, cache)
+    return scores
+
+
+def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path, *, models=MODELS,
+             settings=tuple(SETTINGS), max_steps: int = 500, device: str = "cpu", progress: bool = True,
+             protocol: str = "") -> dict:
+    """Train every (split, model, setting) and write the tables; rerunning resumes.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Every trial the splits refer to.
+    splits : list of Split
+    base_config : stisenet.train.TrainConfig
+        Shared by every run; each row changes only the variant, the setting and (for the
+        kinematics-only baselines) the modalities.
+    """
+    from stisenet.train import train
+
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad:
+        raise ValueError(f"unknown setting(s) {bad}; use causal and/or non-causal")
+    by_id = {t.id: t for t in trials}
+    has_events = all(t.events is not None and t.events.shape[1] > 0 for t in trials)
+    out = Path(out)
+    scores: dict[tuple[str, str], list[dict]] = {}
+    for split in splits:
+        train_trials = [by_id[i] for i in split.train_ids]
+        test_trials = [by_id[i] for i in split.test_ids]
+        for setting in settings:
+            for model in models:
+                cfg = model_config(base_config, model, SETTINGS[setting], has_events)
+                run_dir = out / "runs" / split.name.replace("/", "-").replace("=", "-") / f"{model}-{setting}"
+                done = run_dir / "scores.json"
+                if not done.exists():
+                    train(cfg, train_trials, None, run_dir, max_steps=max_steps, device=device, progress=progress)
+                scores.setdefault((setting, model), []).append(_score_run(run_dir, test_trials))
+    tables = []
+    for setting in settings:
+        rows = []
+        for model in models:
+            per_split = scores[(setting, model)]
+            row = {"model": model}
+            for m in METRICS:
+                values = np.array([s[m] for s in per_split])
+                row[m] = round(float(values.mean()), 2)
+                row[f"{m}_std"] = round(float(values.std()), 2)
+            rows.append(row)
+        tables.append({"setting": setting, "rows": rows})
+    result = {"protocol": protocol, "splits": [s.name for s in splits], "models": list(models),
+              "max_steps": max_steps, "averaging": "per test trial, then mean over trials, then mean over splits",
+              "tables": tables}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(result, indent=1))
+    (out / "results.md").write_text(to_markdown(result))
+    return result
+
+
+def to_markdown(result: dict) -> str:
+    """Tables III/IV layout: one table per setting, one row per model, metrics in percent."""
+    lines = [f"# Evaluation: {result['protocol']} ({len(result['splits'])} splits, "
+             f"{result['max_steps']} updates per run)", "", f"Averaging: {result['averaging']}.", ""]
+    for table in result["tables"]:
+        lines += [f"## {table['setting']}", "", "| model | " + " | ".join(METRICS) + " |",
+                  "|---|" + "---|" * len(METRICS)]
+        for row in table["rows"]:
+            cells = [f"{row[m]:.1f} ± {row[m + '_std']:.1f}" for m in METRICS]
+            lines.append(f"| {row['model']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)

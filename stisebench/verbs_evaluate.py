@@ -1,0 +1,59 @@
+"""``stise evaluate``: train and score models under a protocol (Tables III/IV)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from stisebench.common import CliError, load_config, parse_list, write_resolved
+
+
+def add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="train and score models under a protocol (the paper's Tables III/IV)",
+                       description="For every split of the protocol, model and setting: train with the same "
+                                   "budget, predict the test trials, score them; write results.json and "
+                                   "results.md. Rerunning resumes finished and interrupted runs.")
+    p.add_argument("--data", required=True, help="dataset folder or jigsaws:PATH")
+    p.add_argument("--protocol", required=True, choices=["louo", "kfold", "held_out_technique", "held_out_nuisance"])
+    p.add_argument("--models", default="stisenet,no,na,lstm,tcn", help="comma-separated (default all five)")
+    p.add_argument("--settings", default="non-causal,causal", help="causal and/or non-causal")
+    p.add_argument("--k", type=int, default=5, help="folds for --protocol kfold")
+    p.add_argument("--factor", help="nuisance key for held_out_nuisance, e.g. light.intensity")
+    p.add_argument("--test-range", help="low,high of --factor held out for testing")
+    p.add_argument("--modalities", help="inputs of the StiseNet rows, e.g. vis,kin,evt (default: what the data has)")
+    p.add_argument("--config", help="TrainConfig JSON shared by every run")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_evaluate)
+
+
+def _evaluate(args) -> int:
+    from eval.evaluate import evaluate, make_splits
+    from stisenet.data import open_dataset
+    from stisenet.train import TrainConfig
+
+    trials = list(open_dataset(args.data))
+    if not trials:
+        raise CliError(f"{args.data} holds no trials")
+    models = [m for m in args.models.split(",") if m]
+    settings = [s for s in args.settings.split(",") if s]
+    test_range = parse_list(args.test_range)
+    if test_range is not None and len(test_range) != 2:
+        raise CliError("--test-range takes low,high")
+    splits = make_splits(trials, args.protocol, k=args.k, seed=args.seed, factor=args.factor,
+                         test_range=tuple(test_range) if test_range else None)
+    d = load_config(args.config)
+    d.setdefault("seed", args.seed)
+    if args.modalities or "modalities" not in d.get("model", {}):
+        has_images = trials[0].has_rgb and trials[0].has_mask
+        default = ("vis,kin,evt" if has_images else "kin,evt") if trials[0].events is not None else "kin"
+        d.setdefault("model", {})["modalities"] = args.modalities or default
+    base = TrainConfig.from_dict(d)
+    out = Path(args.out)
+    result = evaluate(trials, splits, base, out, models=models, settings=settings, max_steps=args.max_steps,
+                      device=args.device, progress=not args.no_progress, protocol=args.protocol)
+    write_resolved(out, "evaluate", {k: v for k, v in vars(args).items() if k != "func"} | {"train": base.to_dict()})
+    print((out / "results.md").read_text())
+    return 0 if result else 1

@@ -1,0 +1,80 @@
+"""Kinematics-only baselines (LSTM, TCN) and the evaluation runner (Tables III/IV)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from eval.evaluate import evaluate, make_splits, to_markdown
+from sim.recorder import kinematics_columns
+from stisenet.baselines import Baseline
+from stisenet.config import StiseNetConfig
+from stisenet.train import TrainConfig
+from stisenet.trial import Trial
+
+COLS = kinematics_columns()[:38]
+
+
+def synthetic_trial(i: int, rng, technique: str, surgeon: str) -> Trial:
+    """Three states that shift the left tooltip's x; a little noise."""
+    T = 160
+    state = (np.arange(T) // 32 % 3).astype(np.int64)
+    kin = rng.normal(0, 0.05, (T, 38)).astype(np.float32)
+    kin[:, 0] += state.astype(np.float32)
+    kin[:, 3:12] = np.eye(3, dtype=np.float32).ravel()
+    return Trial(id=f"t{i:02d}", kinematics=kin, state=state, events=None,
+                 meta={"surgeon": surgeon, "technique": technique, "fps": 10.0},
+                 kinematics_columns=COLS, state_names=["S1", "S2", "S3"])
+
+
+@pytest.mark.parametrize("variant", ["lstm", "tcn"])
+def test_causal_baselines_do_not_see_the_future(variant):
+    torch.manual_seed(0)
+    kin = torch.randn(2, 12, 26)
+    for causal in (True, False):
+        net = Baseline(StiseNetConfig(variant=variant, causal=causal, modalities=("kin",), kin_dim=26, n_classes=5)).eval()
+        later = kin.clone()
+        later[:, 8:] += 1.0
+        a, b = net({"kin": kin})["logits"], net({"kin": later})["logits"]
+        assert a.shape == (2, 12, 5)
+        if causal:
+            assert torch.allclose(a[:, :8], b[:, :8], atol=1e-6)
+        else:
+            assert not torch.allclose(a[:, :8], b[:, :8], atol=1e-6)
+
+
+def test_baselines_read_kinematics_only():
+    with pytest.raises(ValueError, match="baseline"):
+        StiseNetConfig(variant="lstm", modalities=("vis", "kin"))
+
+
+def test_evaluate_writes_both_tables_and_resumes(tmp_path):
+    rng = np.random.default_rng(1)
+    trials = [synthetic_trial(i, rng, ["a", "b", "c"][i % 3], f"s{i % 2}") for i in range(6)]
+    splits = make_splits(trials, "held_out_technique")
+    assert len(splits) == 3
+    base = TrainConfig.from_dict({"model": {"modalities": ["kin"], "t_obs": 8, "n_classes": 3}, "batch_size": 8})
+    result = evaluate(trials, splits, base, tmp_path, models=("na", "lstm", "tcn"), max_steps=40,
+                      progress=False, protocol="held_out_technique")
+    assert [t["setting"] for t in result["tables"]] == ["non-causal", "causal"]
+    for table in result["tables"]:
+        assert [r["model"] for r in table["rows"]] == ["na", "lstm", "tcn"]
+        for row in table["rows"]:
+            assert 0 <= row["accuracy"] <= 100 and row["accuracy"] > 50  # states are easy here
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(result))
+    md = (tmp_path / "results.md").read_text()
+    assert md == to_markdown(result) and "| lstm |" in md
+    scores = sorted(tmp_path.glob("runs/*/*/scores.json"))
+    assert len(scores) == 3 * 3 * 2
+    mtimes = [p.stat().st_mtime_ns for p in scores]
+    evaluate(trials, splits, base, tmp_path, models=("na", "lstm", "tcn"), max_steps=40, progress=False)
+    assert [p.stat().st_mtime_ns for p in scores] == mtimes  # finished runs are not redone
+
+
+def test_protocol_names_are_checked():
+    with pytest.raises(ValueError, match="unknown protocol"):
+        make_splits([], "leave_one_out")
+    with pytest.raises(ValueError, match="factor"):
+        make_splits([], "held_out_nuisance")
