@@ -327,7 +327,9 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
                     control_hz=tr.control_hz, duration_scale=tr.duration_scale)
     values = plan.nuisance
     cfg = nz.apply_structural(scene_config_for(task, spec.scene_config()), values)
-    res = run_trial(task, plan.seed, scene_config=cfg, image_size=(spec.image.width, spec.image.height),
+    images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
+    res = run_trial(task, plan.seed, scene_config=cfg,
+                    image_size=(spec.image.width, spec.image.height) if images else None,
                     modalities=spec.image.modalities,
                     after_build=lambda scene: nz.apply_parametric(scene, values),
                     before_frame=lambda scene, i: nz.on_frame(scene, values, plan.seed, i))

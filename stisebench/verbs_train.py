@@ -76,6 +76,11 @@ def add_train(sub) -> None:
                        description="Train StiseNet (variant stisenet, no or na) on split train of a dataset of ours "
                        "(validated on val) or on every trial of jigsaws:PATH. Rerunning the same command resumes "
                        "the run; a larger --max-steps continues it.")
+    _add_train_arguments(p)
+    p.set_defaults(func=run_train)
+
+
+def _add_train_arguments(p) -> None:
     p.add_argument("--data", required=True, metavar="URI",
                    help="dataset folder of ours, or jigsaws:PATH (a JIGSAWS task folder)")
     p.add_argument("--variant", metavar="VARIANT",
@@ -111,8 +116,8 @@ def add_train(sub) -> None:
     p.add_argument("--image-size", type=int, metavar="S",
                    help="side of the model images (default: the data's, at most 256)")
     p.add_argument("--num-workers", type=int, metavar="N", help="data loader worker processes")
+    p.add_argument("--users", metavar="LIST", help="JIGSAWS users to train on, e.g. B,C (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run_train)
 
 
 # ------------------------------------------------------------------ the verb --------------------
@@ -357,11 +362,15 @@ def _open(args) -> dict:
             if args.val_split is not None and args.val_split != "none":
                 raise CliError("--val-split: JIGSAWS has no stored splits; train on all of it and evaluate "
                                "with `stise evaluate`")
-            train = list(open_dataset(uri))
+            users = getattr(args, "users", None)
+            where = {"surgeon": [u.strip() for u in users.split(",") if u.strip()]} if users else None
+            train = list(open_dataset(uri, where=where))
             if not train:
-                raise CliError(f"--data {uri}: no JIGSAWS trials found there")
+                raise CliError(f"--data {uri}: no JIGSAWS trials found there" + (f" for users {users}" if users else ""))
             return {"kind": "jigsaws", "train": train, "val": [], "train_split": None, "val_split": None,
                     "default_modalities": ("kin",), "masks": False, "image_side": None}
+        if getattr(args, "users", None):
+            raise CliError("--users selects JIGSAWS users; for a dataset of ours use its splits")
         ds = open_dataset(uri)
         splits = sorted({r.get("split") for r in ds.index})
         train_ds = open_dataset(uri, split=args.train_split)

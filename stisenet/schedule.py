@@ -24,8 +24,8 @@ class ScheduledAdversarialOptimizer:
     def __init__(self, model: StiseNet):
         self.model = model
         self.config = model.config
-        self.p1_params = model.p1_parameters()
-        self.p2_params = model.p2_parameters()
+        self.p1_params = [p for p in model.p1_parameters() if p.requires_grad]  # frozen modules stay out
+        self.p2_params = [p for p in model.p2_parameters() if p.requires_grad]
         self.opt_p1 = torch.optim.Adam(self.p1_params, lr=self.config.lr)
         self.opt_p2 = torch.optim.Adam(self.p2_params, lr=self.config.lr) if self.p2_params else None
         self.n_steps = 0

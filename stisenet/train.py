@@ -133,6 +133,17 @@ class TrainConfig:
         from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
     freeze_vis_trunk : bool
         Keep the visual trunk fixed and train on its precomputed features (see the module notes).
+    init_from : str, optional
+        Fine-tuning: a training run folder whose final weights initialise the model (every
+        parameter of matching name and shape; the normaliser is refitted on this run's data).
+    head_map : dict of str to list of int, optional
+        With ``init_from``, how the state read-out (M's last layer, or a baseline's) is
+        initialised when the class sets differ: target class (as a string) -> source classes
+        whose weight rows are averaged; target classes not listed keep a fresh initialisation.
+        An empty dict re-initialises the whole read-out; None keeps it (same classes only).
+    freeze : list of str
+        P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
+        ``net`` ...; see ``p1_modules``).
     unet_init : str, optional
         Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
         ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
@@ -151,6 +162,9 @@ class TrainConfig:
     technique_clusters: dict[str, int] | None = None
     freeze_vis_trunk: bool = False
     unet_init: str | None = None
+    init_from: str | None = None
+    head_map: dict[str, list[int]] | None = None
+    freeze: tuple[str, ...] = ()
 
     def __post_init__(self):
         if isinstance(self.model, Mapping):
@@ -173,6 +187,14 @@ class TrainConfig:
                 _fail("technique_clusters", "is not a mapping of trial id to cluster id",
                       "use {trial_id: integer >= 0, ...}")
             self.technique_clusters = dict(clusters)
+        self.freeze = tuple(self.freeze)
+        if self.head_map is not None:
+            if self.init_from is None:
+                _fail("head_map", "is set without init_from", "give the pretrained run in init_from")
+            if not isinstance(self.head_map, Mapping) or not all(
+                    isinstance(v, (list, tuple)) and all(_is_int(i) and i >= 0 for i in v) for v in self.head_map.values()):
+                _fail("head_map", "is not a mapping of target class to source classes", 'use {"0": [0, 3], ...}')
+            self.head_map = {str(k): [int(i) for i in v] for k, v in self.head_map.items()}
         if (self.freeze_vis_trunk or self.unet_init is not None) and "vis" not in self.model.modalities:
             _fail("freeze_vis_trunk" if self.freeze_vis_trunk else "unet_init", "needs 'vis' in model.modalities",
                   "add 'vis' or drop the option")
@@ -252,6 +274,49 @@ def build_model(config: StiseNetConfig) -> nn.Module:
     from stisenet.baselines import BASELINES, Baseline
 
     return Baseline(config) if config.variant in BASELINES else VisualFeatureStiseNet(config)
+
+
+def _readout(model: nn.Module) -> nn.Linear:
+    """The per-frame state read-out layer of a StiseNet or a baseline."""
+    return model.net.head if hasattr(model, "net") else model.M.head
+
+
+def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
+    """Fine-tuning: load a pretrained run's weights, map or reset the read-out, freeze modules."""
+    path = Path(cfg.init_from) / CHECKPOINT_DIR / LAST_CHECKPOINT
+    if not path.is_file():
+        raise ValueError(f"init_from {cfg.init_from}: no checkpoint at {path}; train the pretrained run first")
+    source = load_checkpoint(path)["model"]
+    own = model.state_dict()
+    head = _readout(model)
+    head_names = {n for n, p in model.named_parameters() if any(p is q for q in head.parameters())}
+    if cfg.head_map is None:
+        mismatched = [k for k in own if k in source and source[k].shape != own[k].shape]
+        if mismatched:
+            raise ValueError(f"init_from {cfg.init_from}: shapes differ for {mismatched[:3]} (other classes?); "
+                             "give head_map (an empty one re-initialises the read-out)")
+    missing = [k for k in own if k not in source and k not in head_names]
+    if missing:
+        raise ValueError(f"init_from {cfg.init_from}: the pretrained model lacks {missing[:3]}; "
+                         "pretrain with the same variant and modalities")
+    keep = {k: v for k, v in source.items() if k in own and v.shape == own[k].shape
+            and (cfg.head_map is None or k not in head_names)}
+    model.load_state_dict(keep, strict=False)
+    if cfg.head_map:
+        (w_name,) = [n for n in head_names if n.endswith("weight")]
+        (b_name,) = [n for n in head_names if n.endswith("bias")]
+        w_src, b_src = source[w_name], source[b_name]
+        with torch.no_grad():
+            for target, sources in cfg.head_map.items():
+                if sources:
+                    head.weight[int(target)] = w_src[sources].mean(0)
+                    head.bias[int(target)] = b_src[sources].mean()
+    modules = model.p1_modules()
+    unknown = [m for m in cfg.freeze if m not in modules]
+    if unknown:
+        raise ValueError(f"freeze: no P1 module {unknown}; modules are {sorted(modules)}")
+    for name in cfg.freeze:
+        modules[name].requires_grad_(False)
 
 
 def train(config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial] | None,
@@ -505,6 +570,8 @@ class _Trainer:
             unet = UNet(3, len(PAPER_CLASSES), cfg.model.vis_width, cfg.model.vis_depth)
             unet.load_state_dict(torch.load(cfg.unet_init, map_location="cpu", weights_only=True))
             self.model.extractors["vis"].init_from_unet(unet.to(self.device))
+        if cfg.init_from is not None:
+            _init_from_run(self.model, cfg)
         visual_features = None
         if cfg.freeze_vis_trunk:
             self.model.freeze_visual_trunk()
