@@ -10,7 +10,7 @@ over splits (eval.metrics.score_trials).
     python experiments/sim2real_jigsaws.py --jigsaws ../shared/data/jigsaws-sample/Suturing \
         --out runs/sim2real --steps 600
 
-writes OUT/results.json and OUT/results.md (a copy of both lives in experiments/results/).
+writes OUT/results.json and OUT/results.md and copies both to experiments/results/sim2real_jigsaws.*.
 Every step is a `stise` verb and resumes when the script is run again.
 """
 
@@ -89,6 +89,10 @@ def main() -> None:
                          f"{m['f1@25']:.1f} | {m['f1@50']:.1f} |")
         lines.append("")
     (out / "results.md").write_text("\n".join(lines))
+    results_dir = Path(__file__).parent / "results"
+    results_dir.mkdir(exist_ok=True)
+    (results_dir / "sim2real_jigsaws.json").write_text(json.dumps(results, indent=1))
+    (results_dir / "sim2real_jigsaws.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
 
