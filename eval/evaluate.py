@@ -51,11 +51,15 @@ def make_splits(trials, protocol: str, *, k: int = 5, seed: int = 0, factor: str
 
 
 def model_config(base, model: str, causal: bool, has_events: bool):
-    """The TrainConfig of one table row: the base config with the row's variant, setting and inputs."""
+    """The TrainConfig of one table row: the base config with the row's variant, setting and inputs.
+
+    The kinematics-only baselines drop the visual options (U-Net initialisation, frozen trunk).
+    """
     m = base.model
     modalities = ("kin",) if model in ("lstm", "tcn") else tuple(x for x in m.modalities
                                                                   if x != "evt" or has_events)
-    return replace(base, model=replace(m, variant=model, causal=causal, modalities=modalities))
+    visual = {} if "vis" in modalities else {"unet_init": None, "freeze_vis_trunk": False}
+    return replace(base, model=replace(m, variant=model, causal=causal, modalities=modalities), **visual)
 
 
 def _score_run(run_dir: Path, test_trials) -> dict:

@@ -73,6 +73,16 @@ def test_evaluate_writes_both_tables_and_resumes(tmp_path):
     assert [p.stat().st_mtime_ns for p in scores] == mtimes  # finished runs are not redone
 
 
+def test_baseline_rows_drop_the_visual_options():
+    from eval.evaluate import model_config
+
+    base = TrainConfig.from_dict({"model": {"modalities": ["vis", "kin"], "image_size": 32}, "freeze_vis_trunk": True,
+                                  "unet_init": "/somewhere/unet.pt"})
+    row = model_config(base, "lstm", True, has_events=False)
+    assert row.model.modalities == ("kin",) and not row.freeze_vis_trunk and row.unet_init is None
+    assert model_config(base, "no", False, has_events=False).freeze_vis_trunk
+
+
 def test_protocol_names_are_checked():
     with pytest.raises(ValueError, match="unknown protocol"):
         make_splits([], "leave_one_out")
