@@ -46,7 +46,7 @@ def make_splits(trials, protocol: str, *, k: int = 5, seed: int = 0, factor: str
     if protocol == "held_out_nuisance":
         if factor is None or test_range is None:
             raise ValueError("held_out_nuisance needs a factor key and a test range [low, high]")
-        return [held_out_nuisance(trials, factor, *test_range, train_inside=False)]
+        return held_out_nuisance(trials, factor, *test_range, train_inside=False)
     raise ValueError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
 
 

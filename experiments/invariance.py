@@ -35,13 +35,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--factor", default="light.intensity")
     ap.add_argument("--test-range", default="0.4,0.8", help="held-out range of --factor (dim light)")
+    ap.add_argument("--models", default="stisenet,no,na,lstm,tcn")
+    ap.add_argument("--settings", default="non-causal,causal")
     args = ap.parse_args()
     demo, out = Path(args.demo), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = out / "train.json"
     cfg.write_text(json.dumps({"freeze_vis_trunk": True, "unet_init": str((demo / "runs/stisenet/unet.pt").resolve()),
                                "model": {"image_size": 64}}))
-    common = ["--data", str(demo / "data"), "--models", "stisenet,no,na,lstm,tcn", "--settings", "non-causal,causal",
+    common = ["--data", str(demo / "data"), "--models", args.models, "--settings", args.settings,
               "--config", str(cfg), "--max-steps", str(args.steps), "--no-progress"]
     run(["evaluate", *common, "--protocol", "held_out_technique", "--out", str(out / "held_out_technique")])
     run(["evaluate", *common, "--protocol", "held_out_nuisance", "--factor", args.factor,

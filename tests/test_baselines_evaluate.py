@@ -83,6 +83,15 @@ def test_baseline_rows_drop_the_visual_options():
     assert model_config(base, "no", False, has_events=False).freeze_vis_trunk
 
 
+def test_held_out_nuisance_splits_on_the_factor():
+    rng = np.random.default_rng(2)
+    trials = [synthetic_trial(i, rng, "a", "s0") for i in range(4)]
+    for i, t in enumerate(trials):
+        t.meta["nuisance"] = {"light.intensity": [0.5, 0.7, 1.2, 1.5][i]}
+    (split,) = make_splits(trials, "held_out_nuisance", factor="light.intensity", test_range=(0.4, 0.8))
+    assert sorted(split.test_ids) == ["t00", "t01"] and sorted(split.train_ids) == ["t02", "t03"]
+
+
 def test_protocol_names_are_checked():
     with pytest.raises(ValueError, match="unknown protocol"):
         make_splits([], "leave_one_out")
