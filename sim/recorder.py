@@ -24,7 +24,6 @@ driver (scripted surgeon, environment) states them at every frame.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 
 import mujoco
 import numpy as np

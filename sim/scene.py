@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -84,9 +84,8 @@ class SceneConfig:
     timestep: float = 0.002
 
     def __post_init__(self) -> None:
-        for name in ("tissue_size",):
-            if any(v <= 0 for v in getattr(self, name)):
-                raise ValueError(f"SceneConfig.{name} must be positive, got {getattr(self, name)}")
+        if any(v <= 0 for v in self.tissue_size):
+            raise ValueError(f"SceneConfig.tissue_size must be positive, got {self.tissue_size}")
         positive = ("seam_length", "bite", "needle_radius", "needle_wire_radius", "thread_length",
                     "thread_radius", "timestep", "throw_spacing")
         for name in positive:

@@ -39,7 +39,6 @@ from stisenet.train import (
     CONFIG_FILE,
     LAST_CHECKPOINT,
     TrainConfig,
-    VisualFeatureStiseNet,
     build_model,
     load_checkpoint,
 )

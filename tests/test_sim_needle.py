@@ -1,6 +1,5 @@
 """Needle grasp, rigid carry, hand-off, release (fall or lodge), and determinism."""
 
-import mujoco
 import numpy as np
 import pytest
 

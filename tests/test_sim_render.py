@@ -105,7 +105,7 @@ def test_intrinsics_match_mujoco_projection(scene):
     """The recorded pose and intrinsics agree with MuJoCo's own camera: the optical axis hits the
     image centre and the field of view spans the image height."""
     with Renderer(scene, 96, 64) as r:
-        K, T = r.camera_K(), r.camera_T_world()
+        T = r.camera_T_world()
         cam = scene.camera_id
         ahead = scene.data.cam_xpos[cam] - 0.05 * scene.data.cam_xmat[cam].reshape(3, 3)[:, 2]
         uv, z = r.project(ahead[None])
