@@ -87,7 +87,7 @@ class MotionController:
             for arm, q in self._goal.items():
                 sc.data.ctrl[sc.arms[arm].actuators] = start[arm] + (q - start[arm]) * (i / self.substeps)
             mujoco.mj_step(sc.model, sc.data)
-        mujoco.mj_forward(sc.model, sc.data)
+        sc.refresh()
         self._goal.clear()
 
     def follow(self, paths: dict[str, Callable[[float], tuple[np.ndarray, np.ndarray | None]]],

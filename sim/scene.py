@@ -407,10 +407,25 @@ class SurgicalScene:
         self.data.time = 0.0
 
     def step(self, n: int = 1) -> None:
-        """Advance `n` physics steps, then recompute derived quantities (poses, velocities) for the
-        new state, so that sensing right after a step sees the state it reports the time of."""
+        """Advance `n` physics steps, then :meth:`refresh` the derived quantities."""
         mujoco.mj_step(self.model, self.data, nstep=int(n))
-        mujoco.mj_forward(self.model, self.data)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute what sensing reads (body, site and camera poses, velocities) for the current
+        ``qpos``/``qvel``, so that sensing right after a step sees the state it reports the time of.
+
+        ``mj_step`` leaves these at the state *before* its last update. This is the part of
+        ``mj_forward`` that sensing needs (kinematics, com-based quantities, camera and light poses,
+        com velocities), without collision, actuation or the constraint solve, which cost about as
+        much as another step; the next ``mj_step`` recomputes everything, so the trajectory is
+        unchanged.
+        """
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        mujoco.mj_comVel(m, d)
 
     def joint_positions(self, arm: str) -> np.ndarray:
         return self.data.qpos[self.arms[arm].qpos_adr].copy()

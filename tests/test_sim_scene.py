@@ -73,3 +73,22 @@ def test_stitch_points_follow_tissue_pose():
     scene = SurgicalScene(cfg)
     site = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, "entry_1")
     np.testing.assert_allclose(scene.data.site_xpos[site], pts[1, 0], atol=1e-9)
+
+
+def test_refresh_after_a_step_matches_a_full_forward_for_what_sensing_reads():
+    """`SurgicalScene.step` refreshes poses and velocities cheaply instead of a full mj_forward."""
+    scene = SurgicalScene()
+    random_targets(scene, np.random.default_rng(3))
+    scene.step(25)
+    full = mujoco.MjData(scene.model)
+    for field in ("time", "qpos", "qvel", "act", "ctrl", "eq_active"):
+        setattr(full, field, getattr(scene.data, field))
+    mujoco.mj_forward(scene.model, full)
+    for field in ("xpos", "xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat", "light_xpos", "cvel", "cdof"):
+        np.testing.assert_array_equal(getattr(scene.data, field), getattr(full, field), err_msg=field)
+    v_ours, v_full = np.zeros(6), np.zeros(6)
+    site = scene.arms["psm_left"].site
+    mujoco.mj_objectVelocity(scene.model, scene.data, mujoco.mjtObj.mjOBJ_SITE, site, v_ours, 0)
+    mujoco.mj_objectVelocity(scene.model, full, mujoco.mjtObj.mjOBJ_SITE, site, v_full, 0)
+    np.testing.assert_array_equal(v_ours, v_full)
+
