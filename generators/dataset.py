@@ -30,7 +30,9 @@ from pathlib import Path
 import numpy as np
 
 FORMAT_VERSION = 1
-GENERATOR_VERSION = "0.1.0"
+#: Bumped whenever the same spec would give different arrays (0.2.0: the thread has 8 links, not 16),
+#: so that resuming never mixes episodes of two generator versions in one dataset.
+GENERATOR_VERSION = "0.2.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.
 SCHEMA: dict[str, dict[str, str]] = {
@@ -410,6 +412,10 @@ def prepare_output(out: Path, header: dict) -> None:
             old = json.loads(existing.read_text())
             if old.get("spec") != header["spec"] or old.get("format_version") != header["format_version"]:
                 raise SpecError(f"{out} holds a dataset with a different spec; choose another --out or delete it")
+            if old.get("generator_version") != header["generator_version"]:
+                raise SpecError(f"{out} was written by generator {old.get('generator_version')}, this is "
+                                f"{header['generator_version']}: resuming would mix the two; choose another --out "
+                                f"or delete it")
         elif any(out.iterdir()):
             raise SpecError(f"{out} is not empty and holds no dataset; choose an empty or new --out")
     else:

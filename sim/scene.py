@@ -72,7 +72,7 @@ class SceneConfig:
     needle_segments: int = 10
     needle_start: Vec3 = (-0.012, 0.016, 0.0)  # where the needle lies at reset (pad frame, on the surface)
     thread_length: float = 0.10
-    thread_segments: int = 16
+    thread_segments: int = 8  # 12.5 mm links; step cost grows fast with links (~46 us/step at 8, ~110 at 16)
     thread_radius: float = 0.0004
     # Camera and rendering.
     camera_fovy_deg: float = 60.0
@@ -262,6 +262,9 @@ def needle_arc(cfg: SceneConfig, n: int) -> np.ndarray:
     return np.stack([cfg.needle_radius * np.cos(phi), cfg.needle_radius * np.sin(phi), np.zeros(n)], axis=1)
 
 
+_THREAD_REF_LINK = 0.00625  # m: the link length at which the thread's joint constants below are given
+
+
 def _add_needle_and_thread(root: mjcf.RootElement, cfg: SceneConfig) -> None:
     start = cfg.pad_to_world(np.asarray(cfg.needle_start)) + np.array([0, 0, cfg.needle_wire_radius + 1e-4])
     needle = root.worldbody.add("body", name="needle", pos=start, euler=(0, 0, cfg.tissue_yaw))
@@ -276,14 +279,18 @@ def _add_needle_and_thread(root: mjcf.RootElement, cfg: SceneConfig) -> None:
     needle.add("site", name="needle_tip", pos=pts[0], size=(0.0005,), group=4)
     needle.add("site", name="needle_tail", pos=pts[-1], size=(0.0005,), group=4)
     # Thread: nested bodies from the needle's tail, each a capsule along its local x with a ball
-    # joint at its start; it lies on the tissue (soft contacts) and follows the needle.
+    # joint at its start; it lies on the tissue (soft contacts) and follows the needle. Joint
+    # stiffness and damping are per unit length (a discretised rod's joint stiffness is EI / link
+    # length), so the thread bends alike at any `thread_segments`.
     seg = cfg.thread_length / cfg.thread_segments
+    per_length = _THREAD_REF_LINK / seg
     parent = needle
     pos, euler = pts[-1], (0.0, 0.0, -np.pi / 2)  # leave the tail along the needle's tangent
     m_seg = 0.0006 / cfg.thread_segments
     for k in range(cfg.thread_segments):
         body = parent.add("body", name=f"thread_{k}", pos=pos, euler=euler)
-        body.add("joint", name=f"thread_{k}", type="ball", damping=2e-5, stiffness=5e-6, armature=1e-8)
+        body.add("joint", name=f"thread_{k}", type="ball", damping=2e-5 * per_length,
+                 stiffness=5e-6 * per_length, armature=1e-8)
         body.add("inertial", pos=(seg / 2, 0, 0), mass=m_seg,
                  diaginertia=(m_seg * cfg.thread_radius ** 2, m_seg * seg ** 2 / 12, m_seg * seg ** 2 / 12))
         body.add("geom", name=f"thread_{k}", type="capsule", size=(cfg.thread_radius,),

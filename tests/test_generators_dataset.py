@@ -155,6 +155,19 @@ def test_bad_specs_are_one_line_errors_and_write_nothing(tmp_path, capsys, spec,
     assert not out.exists()
 
 
+def test_resuming_a_dataset_of_another_generator_version_is_refused(tiny, tmp_path, capsys):
+    old = tmp_path / "old"
+    (old / "episodes").mkdir(parents=True)
+    header = json.loads((tiny / "dataset.json").read_text())
+    header["generator_version"] = "0.0.1"
+    (old / "dataset.json").write_text(json.dumps(header))
+    before = sorted(p.name for p in old.rglob("*"))
+    assert main(["generate", "--preset", "tiny", "--out", str(old), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "generator 0.0.1" in err and "--out" in err
+    assert sorted(p.name for p in old.rglob("*")) == before
+
+
 def test_unwritable_output_is_refused(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")

@@ -92,3 +92,12 @@ def test_refresh_after_a_step_matches_a_full_forward_for_what_sensing_reads():
     mujoco.mj_objectVelocity(scene.model, full, mujoco.mjtObj.mjOBJ_SITE, site, v_full, 0)
     np.testing.assert_array_equal(v_ours, v_full)
 
+
+def test_thread_joint_constants_are_per_unit_length():
+    """Halving the link length doubles the joint stiffness and damping (EI / link length)."""
+    constants = {}
+    for n in (8, 16):
+        m = SurgicalScene(SceneConfig(thread_segments=n)).model
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "thread_0")
+        constants[n] = (m.jnt_stiffness[j], m.dof_damping[m.jnt_dofadr[j]])
+    np.testing.assert_allclose(np.array(constants[16]), 2.0 * np.array(constants[8]))
