@@ -24,6 +24,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import cv2
@@ -44,6 +45,7 @@ VELOCITY_PER_MM = 10.0
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # Rec. 709
 _GLARE_SPOTS = (2, 5)           # spots per frame, inclusive range
 _GLARE_RADIUS = (0.015, 0.05)   # spot radius as a fraction of the shorter edge
+_GLARE_EXTENT = 4.3             # radii: a spot is evaluated out to where exp(-d^2 / 2r^2) < 1e-4
 
 
 # -- image corruptions -----------------------------------------------------------------------------
@@ -61,7 +63,10 @@ def _scale(rgb: np.ndarray) -> float:
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    """Round to nearest and saturate to uint8 (in place on the float array `img`)."""
+    np.rint(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
 
 
 def gaussian_blur(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -121,9 +126,16 @@ def sensor_noise(rgb: np.ndarray, std: float, rng: np.random.Generator) -> np.nd
     so `std` is the total noise standard deviation at full white.
     """
     check_rgb(rgb)
-    x = rgb.astype(np.float32)
-    sd = std * np.sqrt(0.25 + 0.75 * x / 255.0)
-    return _to_uint8(x + sd * rng.standard_normal(x.shape, dtype=np.float32))
+    sd = _noise_sd(float(std)).take(rgb)  # per-pixel std from a 256-entry table, (H, W, 3) float32
+    sd *= rng.standard_normal(rgb.shape, dtype=np.float32)
+    sd += rgb
+    return _to_uint8(sd)
+
+
+@functools.lru_cache(maxsize=64)
+def _noise_sd(std: float) -> np.ndarray:
+    levels = np.arange(256, dtype=np.float32)
+    return (std * np.sqrt(0.25 + 0.75 * levels / 255.0)).astype(np.float32)
 
 
 def smooth_field(rng: np.random.Generator, height: int, width: int, cells: int = 4) -> np.ndarray:
@@ -143,7 +155,9 @@ def haze(rgb: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarra
     h, w = rgb.shape[:2]
     alpha = np.clip(density * (0.7 + 0.6 * smooth_field(rng, h, w)), 0.0, 1.0)[..., None]
     colour = 255.0 * rng.uniform(0.82, 0.95) * np.array([1.0, 0.98, 0.95], np.float32)
-    return _to_uint8(rgb.astype(np.float32) * (1.0 - alpha) + alpha * colour)
+    x = rgb.astype(np.float32)
+    x += alpha * (colour - x)  # = x (1 - alpha) + alpha colour
+    return _to_uint8(x)
 
 
 def glare(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
@@ -151,21 +165,27 @@ def glare(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndar
 
     Spot centres are drawn with probability proportional to luminance**4 (highlights on wet tissue
     and metal), 2-5 spots a frame with radii of 1.5-5 % of the shorter edge; each adds up to
-    ``strength * 255`` at its centre (overlaps saturate at that).
+    ``strength * 255`` at its centre (overlaps saturate at that). A spot is evaluated within
+    :data:`_GLARE_EXTENT` radii of its centre, where it has fallen below 1e-4 of its peak.
     """
     check_rgb(rgb)
     h, w = rgb.shape[:2]
-    x = rgb.astype(np.float32)
-    p = ((x @ _LUMA) / 255.0).ravel().astype(np.float64) ** 4 + 1e-6
+    lum = rgb.reshape(-1, 3) @ (_LUMA / 255.0)
+    p = lum.astype(np.float64) ** 4 + 1e-6
     n = int(rng.integers(_GLARE_SPOTS[0], _GLARE_SPOTS[1] + 1))
     centres = rng.choice(h * w, size=n, p=p / p.sum())
     radii = rng.uniform(*_GLARE_RADIUS, n) * min(h, w)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     spots = np.zeros((h, w), np.float32)
     for c, r in zip(centres, radii):
         cy, cx = divmod(int(c), w)
-        spots += np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2.0 * r * r))
-    return _to_uint8(x + (strength * 255.0) * np.minimum(spots, 1.0)[..., None])
+        e = int(np.ceil(_GLARE_EXTENT * r))
+        y0, y1, x0, x1 = max(cy - e, 0), min(cy + e + 1, h), max(cx - e, 0), min(cx + e + 1, w)
+        gy = np.exp(-((np.arange(y0, y1, dtype=np.float32) - cy) ** 2) / np.float32(2.0 * r * r))
+        gx = np.exp(-((np.arange(x0, x1, dtype=np.float32) - cx) ** 2) / np.float32(2.0 * r * r))
+        spots[y0:y1, x0:x1] += np.outer(gy, gx)  # separable Gaussian
+    x = rgb.astype(np.float32)
+    x += (strength * 255.0) * np.minimum(spots, 1.0)[..., None]
+    return _to_uint8(x)
 
 
 def jpeg(rgb: np.ndarray, quality: int, rng: np.random.Generator) -> np.ndarray:
@@ -182,10 +202,18 @@ def vignette(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.n
     corner distance (so the corners are scaled by ``1 - strength``); `rng` is unused."""
     check_rgb(rgb)
     h, w = rgb.shape[:2]
+    return _to_uint8(rgb * _vignette_gain(h, w, float(strength)))
+
+
+@functools.lru_cache(maxsize=16)
+def _vignette_gain(h: int, w: int, strength: float) -> np.ndarray:
+    """The gain map (H, W, 1) float32 of :func:`vignette` (the same for every frame of an episode)."""
     cy, cx = (h - 1) / 2, (w - 1) / 2
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rho2 = ((yy - cy) ** 2 + (xx - cx) ** 2) / max(cy * cy + cx * cx, 1.0)
-    return _to_uint8(rgb.astype(np.float32) * (1.0 - strength * rho2)[..., None])
+    gain = (1.0 - strength * rho2)[..., None].astype(np.float32)
+    gain.flags.writeable = False
+    return gain
 
 
 # -- kinematics corruptions ------------------------------------------------------------------------

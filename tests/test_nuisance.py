@@ -462,3 +462,24 @@ def test_parametric_factors_write_only_the_model_fields_they_own(scene):
     nz.apply_parametric(scene, {})
     changed = [k for k, v in model_fields(scene).items() if not np.array_equal(v, before_restore[k])]
     assert {"light_active", "cam_pos", "cam_fovy", "mat_rgba", "light_diffuse"} <= set(changed)
+
+
+def test_windowed_glare_matches_full_frame_spots_and_vignette_gain_is_cached_read_only():
+    rng = np.random.default_rng(4)
+    rgb = cv2.resize(rng.integers(0, 256, (6, 6, 3), dtype=np.uint8), (96, 80), interpolation=cv2.INTER_CUBIC)
+    out = corruptions.glare(rgb, 0.8, np.random.default_rng(9))
+    # The same draws, with every spot evaluated over the whole frame.
+    g = np.random.default_rng(9)
+    h, w = rgb.shape[:2]
+    p = (rgb.reshape(-1, 3) @ (corruptions._LUMA / 255.0)).astype(np.float64) ** 4 + 1e-6
+    n = int(g.integers(corruptions._GLARE_SPOTS[0], corruptions._GLARE_SPOTS[1] + 1))
+    centres = g.choice(h * w, size=n, p=p / p.sum())
+    radii = g.uniform(*corruptions._GLARE_RADIUS, n) * min(h, w)
+    yy, xx = np.mgrid[0:h, 0:w]
+    spots = sum(np.exp(-((yy - c // w) ** 2 + (xx - c % w) ** 2) / (2.0 * r * r)) for c, r in zip(centres, radii))
+    ref = np.clip(np.rint(rgb + 0.8 * 255.0 * np.minimum(spots, 1.0)[..., None]), 0, 255)
+    assert np.abs(out.astype(int) - ref.astype(int)).max() <= 1
+    a = corruptions.vignette(rgb, 0.5, None)
+    gain = corruptions._vignette_gain(h, w, 0.5)
+    assert not gain.flags.writeable and np.array_equal(a, corruptions.vignette(rgb, 0.5, None))
+    np.testing.assert_array_equal(a[0, 0], np.rint(rgb[0, 0] * np.float32(0.5)))  # corners scaled by 1 - strength
