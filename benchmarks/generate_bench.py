@@ -1,8 +1,21 @@
 """Dataset generation: end-to-end frames/s against the bare renderer on the same scene (target
->= 0.85), two workers against one (target >= 1.7x), and bytes per frame on disk."""
+>= 0.85), two workers against one (target >= 1.7x), and bytes per frame on disk.
+
+The bare renderer replays the generated episodes themselves: for every frame of every episode it
+sets the simulated state (and the frame's camera motion) on the episode's own scene (its
+structural and parametric nuisances applied) and renders the same rgb + segmentation + depth
+passes with a plain ``mujoco.Renderer``, nothing else. Generation is ``write_dataset`` as
+``stise generate`` runs it: worker start-up, planning, simulation, IK, rendering, image and
+kinematics corruptions and the zarr writes are all inside its time.
+
+A per-frame breakdown says where the rest goes: ``simulate`` is the trial run with no images
+(physics, IK, labels, recording), ``render`` the bare replay, and ``rest`` whatever generation
+spends beyond those two (corruptions, compression and writing, worker start-up, scene builds).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -15,44 +28,68 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from generators.dataset import load_spec, plan_episodes, write_dataset  # noqa: E402
-from generators.suture import TaskSpec, scene_config_for  # noqa: E402
-from sim.scene import SurgicalScene  # noqa: E402
+from generators import nuisance as nz  # noqa: E402
+from generators.dataset import (DatasetSpec, EpisodePlan, episode_setup, load_spec, plan_episodes,  # noqa: E402
+                                write_dataset)
+from generators.suture import run_trial  # noqa: E402
 
 SPEC = {"name": "bench", "seed": 3,
         "trials": {"techniques": ["left_to_right", "right_to_left"], "surgeons": ["surgeon_c", "surgeon_a"],
                    "per_combination": 1, "n_throws": 1, "duration_scale": 0.3},
-        "image": {"width": 128, "height": 128}, "nuisance": {"*": "random"}}
+        "image": {"width": 256, "height": 256}, "nuisance": {"*": "random"}}
+SIZES = (256, 128)  # 256: the `default` preset's (the paper's) size; 128 for comparison
 
 
-def _bare_fps(size: int, frames: int) -> float:
-    """The bare renderer: rgb + segmentation + depth passes of the same scene, nothing else."""
-    spec = load_spec(overrides=SPEC)
-    scene = SurgicalScene(scene_config_for(TaskSpec(n_throws=1), spec.scene_config()))
-    r = mujoco.Renderer(scene.model, size, size)
-    rng = np.random.default_rng(0)
-    q0 = scene.data.qpos.copy()
+def _spec(size: int) -> DatasetSpec:
+    return load_spec(overrides={**SPEC, "image": {"width": size, "height": size}})
+
+
+def _simulate(spec: DatasetSpec, plan: EpisodePlan) -> tuple[float, list[np.ndarray]]:
+    """Seconds for the episode's trial without images (as generation runs it), and its frames' qpos."""
+    values = plan.nuisance
+    task, cfg = episode_setup(spec, plan)
+    states: list[np.ndarray] = []
+
+    def before_frame(scene, i):
+        nz.on_frame(scene, values, plan.seed, i)
+        states.append(scene.data.qpos.copy())
+
     t0 = time.perf_counter()
-    for _ in range(frames):
-        scene.data.qpos[:] = q0
-        a = scene.arms["psm_right"]
-        scene.data.qpos[a.qpos_adr] += rng.normal(0, 0.02, len(a.qpos_adr))
-        mujoco.mj_kinematics(scene.model, scene.data)
-        r.update_scene(scene.data, camera=scene.camera_id)
-        r.render()
-        r.enable_segmentation_rendering()
-        r.render()
-        r.disable_segmentation_rendering()
-        r.enable_depth_rendering()
-        r.render()
-        r.disable_depth_rendering()
-    dt = time.perf_counter() - t0
-    r.close()
-    return frames / dt
+    run_trial(task, plan.seed, scene_config=cfg, image_size=None, modalities=(),
+              after_build=lambda scene: nz.apply_parametric(scene, values), before_frame=before_frame)
+    return time.perf_counter() - t0, states
 
 
-def _generate(out: Path, workers: int) -> tuple[float, int]:
-    spec = load_spec(overrides=SPEC)
+def _bare_replay(spec: DatasetSpec, plan: EpisodePlan, states: list[np.ndarray]) -> float:
+    """Seconds for a plain ``mujoco.Renderer`` to render the episode's frames: rgb, segmentation, depth."""
+    from sim.scene import SurgicalScene
+
+    values = plan.nuisance
+    scene = SurgicalScene(episode_setup(spec, plan)[1])
+    nz.apply_parametric(scene, values)
+    m, d = scene.model, scene.data
+    r = mujoco.Renderer(m, spec.image.height, spec.image.width)
+    try:
+        t0 = time.perf_counter()
+        for i, q in enumerate(states):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            nz.on_frame(scene, values, plan.seed, i)
+            mujoco.mj_camlight(m, d)
+            r.update_scene(d, camera=scene.camera_id)
+            r.render()
+            r.enable_segmentation_rendering()
+            r.render()
+            r.disable_segmentation_rendering()
+            r.enable_depth_rendering()
+            r.render()
+            r.disable_depth_rendering()
+        return time.perf_counter() - t0
+    finally:
+        r.close()
+
+
+def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int]:
     t0 = time.perf_counter()
     write_dataset(spec, out, workers=workers, progress=False)
     dt = time.perf_counter() - t0
@@ -64,23 +101,40 @@ def _du(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
+def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
+    spec = _spec(size)
+    plans = plan_episodes(spec)
+    t_sim = t_bare = 0.0
+    for plan in plans:
+        ts, states = _simulate(spec, plan)
+        t_sim += ts
+        t_bare += _bare_replay(spec, plan, states)
+    t1, frames = _generate(spec, tmp / f"w1-{size}", 1)
+    ms = 1e3 / frames
+    out = {
+        "image": f"{size}x{size}", "episodes": len(plans), "frames": frames,
+        "fps_generation_1_worker": round(frames / t1, 2),
+        "fps_bare_renderer_rgb_mask_depth": round(frames / t_bare, 2),
+        "ratio_generation_vs_bare": round(t_bare / t1, 3), "target_ratio": 0.85,
+        "ms_per_frame": {"generation": round(t1 * ms, 2), "simulate": round(t_sim * ms, 2),
+                         "render": round(t_bare * ms, 2), "rest": round((t1 - t_sim - t_bare) * ms, 2)},
+        "bytes_per_frame": int(_du(tmp / f"w1-{size}" / "episodes") / frames),
+    }
+    if two_workers:
+        t2, _ = _generate(spec, tmp / f"w2-{size}", 2)
+        out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
+                   speedup_2_workers=round(t1 / t2, 3), target_speedup=1.7)
+    return out
+
+
 def run() -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="stise-bench-"))
     try:
-        t1, frames = _generate(tmp / "w1", 1)
-        t2, _ = _generate(tmp / "w2", 2)
-        fps_gen = frames / t1
-        fps_bare = _bare_fps(128, 120)
-        size = _du(tmp / "w1" / "episodes")
-        return {
-            "episodes": len(plan_episodes(load_spec(overrides=SPEC))), "frames": frames, "image": "128x128",
-            "fps_generation_1_worker": round(fps_gen, 2),
-            "fps_bare_renderer_rgb_mask_depth": round(fps_bare, 2),
-            "ratio_generation_vs_bare": round(fps_gen / fps_bare, 3), "target_ratio": 0.85,
-            "seconds_1_worker": round(t1, 2), "seconds_2_workers": round(t2, 2),
-            "speedup_2_workers": round(t1 / t2, 3), "target_speedup": 1.7,
-            "bytes_per_frame": int(size / frames),
-            "note": "episode planning, process start-up and dataset writing are all inside the generation time",
-        }
+        by_size = {str(size): _at_size(size, tmp, two_workers=(k == 0)) for k, size in enumerate(SIZES)}
+        return {"trials": dataclasses.asdict(_spec(SIZES[0]).trials), "nuisance": "every factor random",
+                "sizes": by_size,
+                "note": "bare renderer = plain mujoco.Renderer replaying the generated frames' states on each "
+                        "episode's own scene; generation includes worker start-up, planning, corruptions and "
+                        "writing; ms_per_frame.rest = generation - simulate - render"}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -308,6 +308,18 @@ def index_line(meta: dict) -> dict:
     return line
 
 
+def episode_setup(spec: DatasetSpec, plan: EpisodePlan):
+    """The episode's ``(TaskSpec, SceneConfig)``: its trial, and the scene with its structural
+    nuisances applied (parametric and per-frame ones are applied to the compiled scene)."""
+    from generators import nuisance as nz
+    from generators.suture import TaskSpec, scene_config_for
+
+    tr = spec.trials
+    task = TaskSpec(technique=plan.technique, surgeon=plan.surgeon, n_throws=tr.n_throws, fps=tr.fps,
+                    control_hz=tr.control_hz, duration_scale=tr.duration_scale)
+    return task, nz.apply_structural(scene_config_for(task, spec.scene_config()), plan.nuisance)
+
+
 def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     """Generate one episode into ``out_dir/episodes/<id>`` (atomically); return its index line.
 
@@ -317,18 +329,15 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     import zarr
 
     from generators import nuisance as nz
-    from generators.suture import TaskSpec, run_trial, scene_config_for
+    from generators.suture import run_trial
 
     spec = DatasetSpec.from_dict(spec_dict)
     plan = EpisodePlan(**plan_dict)
     final = Path(out_dir) / "episodes" / plan.id
     if final.exists():
         return index_line(json.loads((final / "meta.json").read_text()))
-    tr = spec.trials
-    task = TaskSpec(technique=plan.technique, surgeon=plan.surgeon, n_throws=tr.n_throws, fps=tr.fps,
-                    control_hz=tr.control_hz, duration_scale=tr.duration_scale)
+    task, cfg = episode_setup(spec, plan)
     values = plan.nuisance
-    cfg = nz.apply_structural(scene_config_for(task, spec.scene_config()), values)
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
     res = run_trial(task, plan.seed, scene_config=cfg,
                     image_size=(spec.image.width, spec.image.height) if images else None,
