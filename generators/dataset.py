@@ -30,9 +30,10 @@ from pathlib import Path
 import numpy as np
 
 FORMAT_VERSION = 1
-#: Bumped whenever the same spec would give different arrays (0.2.0: the thread has 8 links, not 16),
-#: so that resuming never mixes episodes of two generator versions in one dataset.
-GENERATOR_VERSION = "0.2.0"
+#: Bumped whenever the same spec would give different arrays, so that resuming never mixes episodes
+#: of two generator versions in one dataset. 0.2.0: the thread has 8 links, not 16. 0.3.0: frames
+#: are rendered in batches of tiles, which moves a few anti-aliased edge pixels.
+GENERATOR_VERSION = "0.3.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.
 SCHEMA: dict[str, dict[str, str]] = {

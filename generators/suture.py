@@ -290,7 +290,8 @@ class SutureScript:
     seed : int
         Trial seed; streams ``"task"`` (plan, durations, jitter) and ``"ik"`` derive from it.
     renderer : Renderer, optional
-        Renders every recorded frame when given.
+        Renders every recorded frame when given (snapshotted as it is recorded, rendered in the
+        renderer's batches; :meth:`frames` returns them).
     on_frame : callable, optional
         Called after each recorded frame with the frame index (for progress).
     on_tick : callable, optional
@@ -317,7 +318,8 @@ class SutureScript:
         self.recorder = Recorder(scene)
         self.labels: list[int] = []
         self.needle_poses: list[np.ndarray] = []
-        self.frames: list[dict[str, np.ndarray]] = []
+        self._frames: list[dict[str, np.ndarray]] = []
+        self._cameras: list[tuple[np.ndarray, np.ndarray]] = []
         self.segments: list[Segment] = []
         self._ticks = 0
         self._state = STATE_CODES[0]
@@ -331,6 +333,15 @@ class SutureScript:
         self._rest_rot = {arm: home[arm][1] for arm in home}
 
     # -- recording -------------------------------------------------------------------------------
+    def frames(self) -> list[dict[str, np.ndarray]]:
+        """The rendered frames so far (``rgb``/``mask``/``depth`` as the renderer gives them, plus
+        ``camera_K`` and ``camera_T_world``); renders any the renderer still holds."""
+        if self.renderer is not None:
+            for f in self.renderer.collect():
+                f["camera_K"], f["camera_T_world"] = self._cameras[len(self._frames)]
+                self._frames.append(f)
+        return self._frames
+
     @property
     def current_state(self) -> str:
         return self._state
@@ -354,10 +365,8 @@ class SutureScript:
         d, b = self.scene.data, self.scene.needle_body
         self.needle_poses.append(np.concatenate([d.xpos[b], d.xquat[b]]))
         if self.renderer is not None:
-            f = self.renderer.render()
-            f["camera_K"] = self.renderer.camera_K()
-            f["camera_T_world"] = self.renderer.camera_T_world()
-            self.frames.append(f)
+            self.renderer.snapshot()  # rendered in batches; collected in frames()
+            self._cameras.append((self.renderer.camera_K(), self.renderer.camera_T_world()))
         if self.on_frame is not None:
             self.on_frame(len(self.labels) - 1)
 
@@ -685,15 +694,16 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
         script = SutureScript(scene, task, seed, renderer=renderer, on_frame=on_frame, on_tick=on_tick,
                               before_frame=before_frame)
         script.run()
+        frames = script.frames()
     finally:
         if renderer is not None:
             renderer.close()
     arrays = script.recorder.arrays()
     arrays["state"] = np.asarray(script.labels, np.int16)
     arrays["needle_pose"] = np.asarray(script.needle_poses, np.float64)
-    if script.frames:
-        for key in script.frames[0]:
-            arrays[key] = np.stack([f[key] for f in script.frames])
+    if frames:
+        for key in frames[0]:
+            arrays[key] = np.stack([f[key] for f in frames])
     meta = {
         "seed": seed,
         "technique": task.technique,

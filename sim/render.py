@@ -58,6 +58,13 @@ def geom_classes(scene: SurgicalScene) -> np.ndarray:
 class Renderer:
     """Render the endoscope camera of a :class:`~sim.scene.SurgicalScene`.
 
+    Frames can be rendered one at a time (:meth:`render`) or in batches (:meth:`snapshot` the
+    current state, :meth:`collect` the frames): a batch renders up to `batch` snapshots side by
+    side in the off-screen framebuffer and reads each pass back once. On llvmpipe most of a small
+    frame's cost is fixed per pass (the read-back waits for the rasteriser), so batches of 16 roughly
+    halve the cost per frame at 64-256 px (see ``benchmarks/``). A snapshot keeps the whole visual
+    state (geoms, camera, lights), so the scene may move on before the batch renders.
+
     Parameters
     ----------
     scene : SurgicalScene
@@ -65,18 +72,23 @@ class Renderer:
         Image size in pixels (at most ``scene.config.max_render_size``).
     modalities : tuple of str
         Any of ``"rgb"``, ``"mask"``, ``"depth"``; the passes not asked for are not rendered.
+    batch : int
+        Most snapshots rendered together (fewer where the framebuffer holds fewer tiles).
 
     Examples
     --------
-    >>> from sim.scene import SurgicalScene
     >>> r = Renderer(SurgicalScene(), 64, 64)
     >>> f = r.render()
     >>> f["rgb"].shape, f["mask"].dtype, f["depth"].dtype
     ((64, 64, 3), dtype('uint8'), dtype('float32'))
+    >>> r.snapshot(); r.snapshot()
+    >>> frames = r.collect()
+    >>> len(frames), bool((frames[0]["rgb"] == frames[1]["rgb"]).all())
+    (2, True)
     """
 
     def __init__(self, scene: SurgicalScene, width: int, height: int,
-                 modalities: tuple[str, ...] = MODALITIES):
+                 modalities: tuple[str, ...] = MODALITIES, batch: int = 16):
         limit = scene.config.max_render_size
         if not (0 < width <= limit and 0 < height <= limit):
             raise ValueError(f"image size {width}x{height} outside 1..{limit}: "
@@ -84,15 +96,48 @@ class Renderer:
         unknown = set(modalities) - set(MODALITIES)
         if unknown:
             raise ValueError(f"unknown modalities {sorted(unknown)}; choose from {MODALITIES}")
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        m = scene.model
         self.scene, self.width, self.height = scene, int(width), int(height)
-        self.modalities = tuple(m for m in MODALITIES if m in modalities)
-        self._gl = mujoco.Renderer(scene.model, self.height, self.width)
-        lut = np.zeros(scene.model.ngeom + 1, np.uint8)
-        lut[1:] = geom_classes(scene)
-        self._lut = lut  # index: geom id + 1 (0 = no geom)
+        self.modalities = tuple(mod for mod in MODALITIES if mod in modalities)
+        buf_w, buf_h = int(m.vis.global_.offwidth), int(m.vis.global_.offheight)
+        self._cols = buf_w // self.width
+        self.batch = int(min(batch, self._cols * (buf_h // self.height)))
+        self._gl = mujoco.GLContext(buf_w, buf_h)
+        self._gl.make_current()
+        self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = scene.camera_id
+        self._slots = [mujoco.MjvScene(m, maxgeom=max(1000, 4 * m.ngeom)) for _ in range(self.batch)]
+        self._pending = 0
+        self._done: list[dict[str, np.ndarray]] = []
+        self._classes = geom_classes(scene)
+        near, far = np.float32(m.vis.map.znear * m.stat.extent), np.float32(m.vis.map.zfar * m.stat.extent)
+        # Reverse-Z depth buffer -> metres along the optical axis, as mujoco.Renderer converts it.
+        c = -(far + near) / (far - near)
+        d = -(np.float32(2) * far * near) / (far - near)
+        self._depth_cd = (np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d)
+
+    _ctx: mujoco.MjrContext | None = None  # so that close() is safe if __init__ failed early
 
     def close(self) -> None:
-        self._gl.close()
+        """Free the GL resources (the MuJoCo context first, while its GL context is current)."""
+        if self._ctx is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._ctx = None
+            self._gl.free()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # at interpreter exit EGL may already be gone; the OS frees it all then
+            pass
 
     def __enter__(self) -> "Renderer":
         return self
@@ -125,7 +170,7 @@ class Renderer:
 
     # -- rendering -------------------------------------------------------------------------------
     def render(self) -> dict[str, np.ndarray]:
-        """Render the current state.
+        """Render the current state now.
 
         Returns
         -------
@@ -134,20 +179,80 @@ class Renderer:
             ``depth`` (H, W) float32 metres along the optical axis (camera z); only the
             modalities this renderer was built for.
         """
-        gl = self._gl
-        gl.update_scene(self.scene.data, camera=self.scene.camera_id)
-        out: dict[str, np.ndarray] = {}
-        if "rgb" in self.modalities:
-            out["rgb"] = gl.render()
-        if "mask" in self.modalities:
-            gl.enable_segmentation_rendering()
-            seg = gl.render()
-            gl.disable_segmentation_rendering()
-            ids = seg[..., 0] + 1
-            ids[seg[..., 1] != _GEOM] = 0
-            out["mask"] = self._lut.take(ids)
-        if "depth" in self.modalities:
-            gl.enable_depth_rendering()
-            out["depth"] = gl.render().astype(np.float32, copy=False)
-            gl.disable_depth_rendering()
+        if self._pending or self._done:
+            raise RuntimeError("collect() the snapshotted frames before rendering a single one")
+        self.snapshot()
+        return self.collect()[0]
+
+    def snapshot(self) -> None:
+        """Keep the current visual state for the next batch (rendered when the batch is full)."""
+        if self._ctx is None:
+            raise RuntimeError("the renderer is closed")
+        mujoco.mjv_updateScene(self.scene.model, self.scene.data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._slots[self._pending])
+        self._pending += 1
+        if self._pending == self.batch:
+            self._render_pending()
+
+    def collect(self) -> list[dict[str, np.ndarray]]:
+        """Every frame snapshotted since the last collect, in order (as :meth:`render` returns them)."""
+        if self._pending:
+            self._render_pending()
+        out, self._done = self._done, []
         return out
+
+    def _render_pending(self) -> None:
+        n, w, h, cols = self._pending, self.width, self.height, self._cols
+        rows = -(-n // cols)
+        W, H = min(n, cols) * w, rows * h
+        tiles = [mujoco.MjrRect((k % cols) * w, (rows - 1 - k // cols) * h, w, h) for k in range(n)]
+        whole = mujoco.MjrRect(0, 0, W, H)
+        frames: list[dict[str, np.ndarray]] = [{} for _ in range(n)]
+
+        def draw(segment: bool) -> None:
+            for k in range(n):
+                flags = self._slots[k].flags
+                flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segment
+                flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segment
+                mujoco.mjr_render(tiles[k], self._slots[k], self._ctx)
+
+        def tile(img: np.ndarray, k: int) -> np.ndarray:  # img already flipped to top-down rows
+            r, c = divmod(k, cols)
+            return img[r * h:(r + 1) * h, c * w:(c + 1) * w]
+
+        self._gl.make_current()
+        if "rgb" in self.modalities:
+            draw(segment=False)
+            buf = np.empty((H, W, 3), np.uint8)
+            mujoco.mjr_readPixels(buf, None, whole, self._ctx)
+            buf = np.flipud(buf)
+            for k in range(n):
+                frames[k]["rgb"] = np.ascontiguousarray(tile(buf, k))
+        if "mask" in self.modalities or "depth" in self.modalities:
+            # One segmentation pass gives both: its colours are geom ids, and its depth buffer is
+            # the one mujoco.Renderer reads depth from (ids, not shading, so more precise far away).
+            draw(segment=True)
+            seg = np.empty((H, W, 3), np.uint8) if "mask" in self.modalities else None
+            zbuf = np.empty((H, W), np.float32) if "depth" in self.modalities else None
+            mujoco.mjr_readPixels(seg, zbuf, whole, self._ctx)
+            if seg is not None:
+                seg = np.flipud(seg)
+                for k in range(n):
+                    frames[k]["mask"] = self._classify(tile(seg, k), self._slots[k])
+            if zbuf is not None:
+                c, d = self._depth_cd
+                depth = (d / (np.flipud(zbuf).astype(np.float64) + c)).astype(np.float32)
+                for k in range(n):
+                    frames[k]["depth"] = np.ascontiguousarray(tile(depth, k))
+        self._done.extend(frames)
+        self._pending = 0
+
+    def _classify(self, seg_rgb: np.ndarray, scn: mujoco.MjvScene) -> np.ndarray:
+        """Class ids (H, W) uint8 from a segmentation tile: colour -> scene geom -> model geom -> class."""
+        segid = seg_rgb[..., 0].astype(np.int32) | (seg_rgb[..., 1].astype(np.int32) << 8) \
+            | (seg_rgb[..., 2].astype(np.int32) << 16)  # 0 = background, else scene geom segid + 1
+        lut = np.zeros(scn.ngeom + 1, np.uint8)
+        for g in scn.geoms[:scn.ngeom]:
+            if g.segid >= 0 and g.objtype == _GEOM:
+                lut[g.segid + 1] = self._classes[g.objid]
+        return lut.take(np.minimum(segid, scn.ngeom))

@@ -117,3 +117,53 @@ def test_intrinsics_match_mujoco_projection(scene):
         assert uv[0, 1] == pytest.approx(-0.5, abs=1e-9)  # top edge of the top pixel row
         R = T[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def _bare_frame(scene, g: mujoco.Renderer, classes: np.ndarray) -> dict:
+    """rgb, mask and depth of the current state from a plain mujoco.Renderer, three passes."""
+    g.update_scene(scene.data, camera=scene.camera_id)
+    rgb = g.render()
+    g.enable_segmentation_rendering()
+    seg = g.render()
+    g.disable_segmentation_rendering()
+    g.enable_depth_rendering()
+    depth = g.render()
+    g.disable_depth_rendering()
+    mask = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), classes[np.maximum(seg[..., 0], 0)], 0)
+    return {"rgb": rgb, "mask": mask.astype(np.uint8), "depth": depth}
+
+
+def test_batched_snapshots_match_a_plain_renderer_frame_by_frame():
+    """Batch 1 is bit-identical to mujoco.Renderer's three passes (mask and depth come from one
+    pass here); tiles of a batch differ from it only at a few anti-aliased edge pixels. A snapshot
+    keeps its state although the scene moves on before the batch renders."""
+    from sim.render import geom_classes
+
+    scene = SurgicalScene()
+    rng = np.random.default_rng(5)
+    poses = [random_workspace_pose(scene, "psm_right", rng) for _ in range(6)]
+    g = mujoco.Renderer(scene.model, 48, 64)
+    classes = geom_classes(scene)
+    a = scene.arms["psm_right"]
+    bare = []
+    with Renderer(scene, 64, 48, batch=1) as one, Renderer(scene, 64, 48, batch=4) as four:
+        for q in poses:
+            scene.data.qpos[a.qpos_adr] = q
+            mujoco.mj_forward(scene.model, scene.data)
+            bare.append(_bare_frame(scene, g, classes))
+            single = one.render()
+            for key in ("rgb", "mask", "depth"):
+                np.testing.assert_array_equal(single[key], bare[-1][key], err_msg=key)
+            four.snapshot()  # 6 snapshots: one full batch of 4, then 2 rendered by collect()
+        batched = four.collect()
+        assert four.collect() == [] and len(batched) == len(poses)
+        with pytest.raises(RuntimeError, match="collect"):
+            four.snapshot()
+            four.render()
+        four.collect()
+    g.close()
+    for b, f in zip(bare, batched):
+        assert (f["mask"] != b["mask"]).mean() < 0.002
+        assert (np.abs(f["rgb"].astype(int) - b["rgb"]).max(-1) > 0).mean() < 0.005
+        np.testing.assert_allclose(f["depth"], b["depth"], atol=1e-5)
+    assert len({f["mask"].tobytes() for f in batched}) == len(poses)  # each tile is its own state
