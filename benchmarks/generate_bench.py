@@ -4,9 +4,9 @@
 The bare renderer replays the generated episodes themselves: for every frame of every episode it
 sets the simulated state (and the frame's camera motion) on the episode's own scene (its
 structural and parametric nuisances applied) and renders the same rgb + segmentation + depth
-passes with a plain ``mujoco.Renderer``, nothing else. Generation is ``write_dataset`` as
-``stise generate`` runs it: worker start-up, planning, simulation, IK, rendering, image and
-kinematics corruptions and the zarr writes are all inside its time.
+passes with a plain ``mujoco.Renderer``, nothing else. Generation is the ``stise generate``
+command, timed from outside: interpreter and worker start-up, planning, simulation, IK, rendering,
+image and kinematics corruptions and the zarr writes are all inside its time.
 
 A per-frame breakdown says where the rest goes: ``simulate`` is the trial run with no images
 (physics, IK, labels, recording), ``render`` the bare replay, and ``rest`` whatever generation
@@ -18,7 +18,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import resource
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,13 +32,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from generators import nuisance as nz  # noqa: E402
-from generators.dataset import (DatasetSpec, EpisodePlan, episode_setup, load_spec, plan_episodes,  # noqa: E402
-                                write_dataset)
+from generators.dataset import DatasetSpec, EpisodePlan, episode_setup, load_spec, plan_episodes  # noqa: E402
 from generators.suture import run_trial  # noqa: E402
 
 SPEC = {"name": "bench", "seed": 3,
         "trials": {"techniques": ["left_to_right", "right_to_left"], "surgeons": ["surgeon_c", "surgeon_a"],
-                   "per_combination": 1, "n_throws": 1, "duration_scale": 0.3},
+                   "per_combination": 2, "n_throws": 1, "duration_scale": 0.3},
         "image": {"width": 256, "height": 256}, "nuisance": {"*": "random"}}
 SIZES = (256, 128)  # 256: the `default` preset's (the paper's) size; 128 for comparison
 
@@ -89,12 +91,22 @@ def _bare_replay(spec: DatasetSpec, plan: EpisodePlan, states: list[np.ndarray])
         r.close()
 
 
-def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int]:
+def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int, float]:
+    """Wall seconds of ``stise generate --workers N`` as a user runs it (a fresh process: interpreter
+    start-up and imports included), the frames it wrote, and the CPU cores it kept busy on average
+    (user + system CPU time of the command and its workers over its wall time)."""
+    cfg = out.with_suffix(".json")
+    cfg.write_text(json.dumps(spec.to_dict()))
+    cmd = [sys.executable, "-m", "stisebench.cli", "generate", "--config", str(cfg), "--out", str(out),
+           "--workers", str(workers), "--no-progress"]
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    write_dataset(spec, out, workers=workers, progress=False)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     frames = sum(json.loads(line)["n_frames"] for line in (out / "index.jsonl").read_text().splitlines())
-    return dt, frames
+    return dt, frames, cpu / dt
 
 
 def _du(path: Path) -> int:
@@ -109,11 +121,11 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
         ts, states = _simulate(spec, plan)
         t_sim += ts
         t_bare += _bare_replay(spec, plan, states)
-    t1, frames = _generate(spec, tmp / f"w1-{size}", 1)
+    t1, frames, cores1 = _generate(spec, tmp / f"w1-{size}", 1)
     ms = 1e3 / frames
     out = {
         "image": f"{size}x{size}", "episodes": len(plans), "frames": frames,
-        "fps_generation_1_worker": round(frames / t1, 2),
+        "fps_generation_1_worker": round(frames / t1, 2), "cpu_cores_busy_1_worker": round(cores1, 2),
         "fps_bare_renderer_rgb_mask_depth": round(frames / t_bare, 2),
         "ratio_generation_vs_bare": round(t_bare / t1, 3), "target_ratio": 0.85,
         "ms_per_frame": {"generation": round(t1 * ms, 2), "simulate": round(t_sim * ms, 2),
@@ -121,8 +133,10 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
         "bytes_per_frame": int(_du(tmp / f"w1-{size}" / "episodes") / frames),
     }
     if two_workers:
-        t2, _ = _generate(spec, tmp / f"w2-{size}", 2)
+        t2, _, cores2 = _generate(spec, tmp / f"w2-{size}", 2)
         out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
+                   fps_generation_2_workers=round(frames / t2, 2), cpu_cores_busy_2_workers=round(cores2, 2),
+                   cpu_cores_available=len(os.sched_getaffinity(0)),
                    speedup_2_workers=round(t1 / t2, 3), target_speedup=1.7)
     return out
 
@@ -134,7 +148,9 @@ def run() -> dict:
         return {"trials": dataclasses.asdict(_spec(SIZES[0]).trials), "nuisance": "every factor random",
                 "sizes": by_size,
                 "note": "bare renderer = plain mujoco.Renderer replaying the generated frames' states on each "
-                        "episode's own scene; generation includes worker start-up, planning, corruptions and "
-                        "writing; ms_per_frame.rest = generation - simulate - render"}
+                        "episode's own scene; generation = the stise generate command timed from outside "
+                        "(start-up, planning, corruptions and writing included); ms_per_frame.rest = "
+                        "generation - simulate - render; the 2-worker speedup cannot exceed "
+                        "cpu_cores_available / cpu_cores_busy_1_worker"}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

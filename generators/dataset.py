@@ -507,6 +507,29 @@ def write_dataset(spec: DatasetSpec, out: str | Path, *, workers: int = 1, execu
     return out
 
 
+def _cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def limit_threads(threads: int) -> None:
+    """Cap this process's library threads at `threads` (set in every worker, before its first render).
+
+    llvmpipe's rasteriser and OpenCV's filters each start one thread per core by default, so N
+    workers on N cores would run N x N threads. ``LP_NUM_THREADS`` and ``OPENCV_FOR_THREADS_NUM``
+    set by the user win.
+    """
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))  # read when the first GL context is made
+    if "OPENCV_FOR_THREADS_NUM" not in os.environ:
+        import cv2
+
+        cv2.setNumThreads(threads)
+
+
+def _ray_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
+    limit_threads(1)  # a Ray task has one CPU
+    return generate_episode(spec_dict, plan_dict, out_dir)
+
+
 def _run_local(jobs, workers: int, _address) -> Iterable[dict]:
     if workers == 1:
         for job in jobs:
@@ -515,7 +538,9 @@ def _run_local(jobs, workers: int, _address) -> Iterable[dict]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    threads = max(1, _cpu_count() // workers)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=limit_threads, initargs=(threads,)) as pool:
         futures = [pool.submit(generate_episode, *job) for job in jobs]
         try:
             for fut in as_completed(futures):
@@ -535,7 +560,7 @@ def _run_ray(jobs, workers: int, address: str | None) -> Iterable[dict]:
         kwargs = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
         ray.init(runtime_env={"env_vars": env}, log_to_driver=False, configure_logging=False, **kwargs)
     try:
-        remote = ray.remote(num_cpus=1)(generate_episode)
+        remote = ray.remote(num_cpus=1)(_ray_episode)
         pending = [remote.remote(*job) for job in jobs]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)

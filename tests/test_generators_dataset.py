@@ -203,3 +203,14 @@ def test_splits_by_surgeon_hold_out_whole_surgeons():
     plans = plan_episodes(spec)
     for p in plans:
         assert p.split == {"surgeon_d": "val", "surgeon_e": "test"}.get(p.surgeon, "train")
+
+
+def test_worker_thread_caps_leave_user_settings_alone():
+    code = ("import os, cv2; from generators.dataset import limit_threads; limit_threads(1); "
+            "print(os.environ['LP_NUM_THREADS'], cv2.getNumThreads())")
+    env = {k: v for k, v in os.environ.items() if k not in ("LP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1"]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "LP_NUM_THREADS": "3"}, cwd=REPO,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "3"
