@@ -61,9 +61,10 @@ class Renderer:
     Frames can be rendered one at a time (:meth:`render`) or in batches (:meth:`snapshot` the
     current state, :meth:`collect` the frames): a batch renders up to `batch` snapshots side by
     side in the off-screen framebuffer and reads each pass back once. On llvmpipe most of a small
-    frame's cost is fixed per pass (the read-back waits for the rasteriser), so batches of 16 roughly
-    halve the cost per frame at 64-256 px (see ``benchmarks/``). A snapshot keeps the whole visual
-    state (geoms, camera, lights), so the scene may move on before the batch renders.
+    frame's cost is fixed per pass (the read-back waits for the rasteriser), so a batch of 16 takes
+    about a third off a 64 px frame and little at 256 px (see ``benchmarks/``). A tile differs from
+    a lone render only at a few anti-aliased edge pixels. A snapshot keeps the whole visual state
+    (geoms, camera, lights), so the scene may move on before the batch renders.
 
     Parameters
     ----------
@@ -83,8 +84,8 @@ class Renderer:
     ((64, 64, 3), dtype('uint8'), dtype('float32'))
     >>> r.snapshot(); r.snapshot()
     >>> frames = r.collect()
-    >>> len(frames), bool((frames[0]["rgb"] == frames[1]["rgb"]).all())
-    (2, True)
+    >>> len(frames), frames[1]["mask"].shape
+    (2, (64, 64))
     """
 
     def __init__(self, scene: SurgicalScene, width: int, height: int,

@@ -483,3 +483,9 @@ def test_windowed_glare_matches_full_frame_spots_and_vignette_gain_is_cached_rea
     gain = corruptions._vignette_gain(h, w, 0.5)
     assert not gain.flags.writeable and np.array_equal(a, corruptions.vignette(rgb, 0.5, None))
     np.testing.assert_array_equal(a[0, 0], np.rint(rgb[0, 0] * np.float32(0.5)))  # corners scaled by 1 - strength
+
+
+def test_corruption_doctests():
+    import doctest
+
+    assert doctest.testmod(corruptions, raise_on_error=False).failed == 0

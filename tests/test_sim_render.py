@@ -167,3 +167,11 @@ def test_batched_snapshots_match_a_plain_renderer_frame_by_frame():
         assert (np.abs(f["rgb"].astype(int) - b["rgb"]).max(-1) > 0).mean() < 0.005
         np.testing.assert_allclose(f["depth"], b["depth"], atol=1e-5)
     assert len({f["mask"].tobytes() for f in batched}) == len(poses)  # each tile is its own state
+
+
+def test_doctests():
+    import doctest
+
+    import sim.render
+
+    assert doctest.testmod(sim.render, raise_on_error=False).failed == 0
