@@ -91,22 +91,30 @@ def _bare_replay(spec: DatasetSpec, plan: EpisodePlan, states: list[np.ndarray])
         r.close()
 
 
-def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int, float]:
+def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int, float, float]:
     """Wall seconds of ``stise generate --workers N`` as a user runs it (a fresh process: interpreter
-    start-up and imports included), the frames it wrote, and the CPU cores it kept busy on average
-    (user + system CPU time of the command and its workers over its wall time)."""
+    start-up and imports included), the frames it wrote, the CPU cores it kept busy on average
+    (user + system CPU time of the command and its workers over its wall time), and the peak
+    resident memory of the command's own process (where a single worker generates), MB."""
     cfg = out.with_suffix(".json")
     cfg.write_text(json.dumps(spec.to_dict()))
-    cmd = [sys.executable, "-m", "stisebench.cli", "generate", "--config", str(cfg), "--out", str(out),
+    cmd = [sys.executable, "-c", _CLI_REPORTING_RSS, "generate", "--config", str(cfg), "--out", str(out),
            "--workers", str(workers), "--no-progress"]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    proc = subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     dt = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    rss_kb = int(proc.stderr.strip().splitlines()[-1].split()[-1])  # ru_maxrss is in kB on Linux
     frames = sum(json.loads(line)["n_frames"] for line in (out / "index.jsonl").read_text().splitlines())
-    return dt, frames, cpu / dt
+    return dt, frames, cpu / dt, rss_kb / 1024
+
+
+# `stise generate`, then its own peak RSS on stderr's last line.
+_CLI_REPORTING_RSS = ("import resource, sys; from stisebench.cli import main; rc = main(sys.argv[1:]); "
+                      "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); "
+                      "sys.exit(rc)")
 
 
 def _du(path: Path) -> int:
@@ -121,7 +129,7 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
         ts, states = _simulate(spec, plan)
         t_sim += ts
         t_bare += _bare_replay(spec, plan, states)
-    t1, frames, cores1 = _generate(spec, tmp / f"w1-{size}", 1)
+    t1, frames, cores1, rss1 = _generate(spec, tmp / f"w1-{size}", 1)
     ms = 1e3 / frames
     out = {
         "image": f"{size}x{size}", "episodes": len(plans), "frames": frames,
@@ -131,9 +139,10 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
         "ms_per_frame": {"generation": round(t1 * ms, 2), "simulate": round(t_sim * ms, 2),
                          "render": round(t_bare * ms, 2), "rest": round((t1 - t_sim - t_bare) * ms, 2)},
         "bytes_per_frame": int(_du(tmp / f"w1-{size}" / "episodes") / frames),
+        "peak_rss_mb_1_worker": round(rss1, 1),
     }
     if two_workers:
-        t2, _, cores2 = _generate(spec, tmp / f"w2-{size}", 2)
+        t2, _, cores2, _ = _generate(spec, tmp / f"w2-{size}", 2)
         out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
                    fps_generation_2_workers=round(frames / t2, 2), cpu_cores_busy_2_workers=round(cores2, 2),
                    cpu_cores_available=len(os.sched_getaffinity(0)),

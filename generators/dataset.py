@@ -10,8 +10,9 @@ Layout (see DESIGN.md and the README)::
         meta.json         the episode's resolved parameters and seeds
         data.zarr         the arrays of :data:`SCHEMA`
 
-An episode becomes visible only when complete: it is written under ``episodes/.tmp-*`` and
-renamed into place. ``index.jsonl`` is rebuilt from the finished episodes' ``meta.json`` at every
+An episode becomes visible only when complete: it is written under ``episodes/.tmp-*`` (its
+images streamed in chunk by chunk as they render, so a worker's memory does not grow with the
+episode) and renamed into place. ``index.jsonl`` is rebuilt from the finished episodes' ``meta.json`` at every
 start, so a run killed at any point resumes by rerunning the same command, and the result equals
 an uninterrupted run (same spec + seed -> identical arrays).
 """
@@ -321,6 +322,49 @@ def episode_setup(spec: DatasetSpec, plan: EpisodePlan):
     return task, nz.apply_structural(scene_config_for(task, spec.scene_config()), plan.nuisance)
 
 
+class _FrameWriter:
+    """Frame sink of :func:`generate_episode`: applies the image nuisances to each frame's RGB,
+    stores depth as float16, and appends whole chunks of frames to the episode's zarr arrays as
+    the frames arrive, so an episode's images are never all in memory at once."""
+
+    def __init__(self, group, chunk: int, values: dict, seed: int):
+        self.group, self.chunk, self.values, self.seed = group, chunk, values, seed
+        self.n = 0
+        self.buffers: dict[str, list[np.ndarray]] = {}
+        self.arrays: dict = {}
+        self.cameras: dict[str, list[np.ndarray]] = {"camera_K": [], "camera_T_world": []}
+
+    def __call__(self, frames: list[dict[str, np.ndarray]]) -> None:
+        from generators import nuisance as nz
+
+        for f in frames:
+            for key in self.cameras:
+                self.cameras[key].append(f.pop(key))
+            if "rgb" in f:
+                f["rgb"] = nz.corrupt_image(f["rgb"], self.values, self.seed, self.n)
+            if "depth" in f:
+                f["depth"] = f["depth"].astype(np.float16)
+            for key, img in f.items():
+                self.buffers.setdefault(key, []).append(img)
+            self.n += 1
+        self._write(final=False)
+
+    def close(self) -> dict[str, np.ndarray]:
+        """Write the last partial chunks; return the camera arrays (empty without images)."""
+        self._write(final=True)
+        return {k: np.stack(v) for k, v in self.cameras.items()} if self.n else {}
+
+    def _write(self, final: bool) -> None:
+        for key, buf in self.buffers.items():
+            while len(buf) >= self.chunk or (final and buf):
+                block = np.stack(buf[:self.chunk])
+                del buf[:self.chunk]
+                if key not in self.arrays:
+                    self.arrays[key] = self.group.create_array(
+                        key, shape=(0,) + block.shape[1:], chunks=(self.chunk,) + block.shape[1:], dtype=block.dtype)
+                self.arrays[key].append(block, axis=0)
+
+
 def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     """Generate one episode into ``out_dir/episodes/<id>`` (atomically); return its index line.
 
@@ -340,23 +384,21 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     task, cfg = episode_setup(spec, plan)
     values = plan.nuisance
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
-    res = run_trial(task, plan.seed, scene_config=cfg,
-                    image_size=(spec.image.width, spec.image.height) if images else None,
-                    modalities=spec.image.modalities,
-                    after_build=lambda scene: nz.apply_parametric(scene, values),
-                    before_frame=lambda scene, i: nz.on_frame(scene, values, plan.seed, i))
-    arrays = res.arrays
-    if "rgb" in arrays:
-        arrays["rgb"] = np.stack([nz.corrupt_image(f, values, plan.seed, i) for i, f in enumerate(arrays["rgb"])])
-    arrays["kinematics"] = nz.corrupt_kinematics(arrays["kinematics"], res.meta["kinematics_columns"], values,
-                                                 plan.seed).astype(np.float32)
-    if "depth" in arrays:
-        arrays["depth"] = arrays["depth"].astype(np.float16)
-
     tmp = final.parent / f".tmp-{plan.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
         group = zarr.open_group(str(tmp / "data.zarr"), mode="w")
+        writer = _FrameWriter(group, spec.chunk_frames, values, plan.seed)
+        res = run_trial(task, plan.seed, scene_config=cfg,
+                        image_size=(spec.image.width, spec.image.height) if images else None,
+                        modalities=spec.image.modalities,
+                        after_build=lambda scene: nz.apply_parametric(scene, values),
+                        before_frame=lambda scene, i: nz.on_frame(scene, values, plan.seed, i),
+                        frame_sink=writer if images else None)
+        arrays = res.arrays
+        arrays.update(writer.close())  # camera_K, camera_T_world; the images are written already
+        arrays["kinematics"] = nz.corrupt_kinematics(arrays["kinematics"], res.meta["kinematics_columns"], values,
+                                                     plan.seed).astype(np.float32)
         for key, arr in arrays.items():
             chunks = (min(spec.chunk_frames, max(1, len(arr))),) + arr.shape[1:]
             group.create_array(key, data=np.ascontiguousarray(arr), chunks=chunks)

@@ -299,12 +299,17 @@ class SutureScript:
     before_frame : callable, optional
         ``before_frame(scene, frame_index)`` runs before each frame is recorded and rendered (per-frame
         appearance changes such as camera shake; it must not touch the physics).
+    frame_sink : callable, optional
+        ``frame_sink(frames)`` receives the rendered frames, in order, as each batch renders (and the
+        rest from :meth:`frames`), instead of the script keeping them: a long trial then never holds
+        its images in memory.
     """
 
     def __init__(self, scene: SurgicalScene, task: TaskSpec, seed: int, renderer: Renderer | None = None,
                  on_frame: Callable[[int], None] | None = None,
                  on_tick: Callable[["SutureScript"], None] | None = None,
-                 before_frame: Callable[[SurgicalScene, int], None] | None = None):
+                 before_frame: Callable[[SurgicalScene, int], None] | None = None,
+                 frame_sink: Callable[[list[dict[str, np.ndarray]]], None] | None = None):
         self.scene, self.task, self.seed = scene, task, seed
         self.cfg = scene.config
         self.technique = get_technique(task.technique)
@@ -319,7 +324,9 @@ class SutureScript:
         self.labels: list[int] = []
         self.needle_poses: list[np.ndarray] = []
         self._frames: list[dict[str, np.ndarray]] = []
+        self._sink = frame_sink if frame_sink is not None else self._frames.extend
         self._cameras: list[tuple[np.ndarray, np.ndarray]] = []
+        self._delivered = 0
         self.segments: list[Segment] = []
         self._ticks = 0
         self._state = STATE_CODES[0]
@@ -335,12 +342,20 @@ class SutureScript:
     # -- recording -------------------------------------------------------------------------------
     def frames(self) -> list[dict[str, np.ndarray]]:
         """The rendered frames so far (``rgb``/``mask``/``depth`` as the renderer gives them, plus
-        ``camera_K`` and ``camera_T_world``); renders any the renderer still holds."""
-        if self.renderer is not None:
-            for f in self.renderer.collect():
-                f["camera_K"], f["camera_T_world"] = self._cameras[len(self._frames)]
-                self._frames.append(f)
+        ``camera_K`` and ``camera_T_world``); renders any the renderer still holds. With a
+        `frame_sink` they went there, and this returns an empty list."""
+        self._deliver(flush=True)
         return self._frames
+
+    def _deliver(self, flush: bool) -> None:
+        if self.renderer is None:
+            return
+        frames = self.renderer.collect(flush=flush)
+        for f in frames:
+            f["camera_K"], f["camera_T_world"] = self._cameras[self._delivered]
+            self._delivered += 1
+        if frames:
+            self._sink(frames)
 
     @property
     def current_state(self) -> str:
@@ -365,8 +380,9 @@ class SutureScript:
         d, b = self.scene.data, self.scene.needle_body
         self.needle_poses.append(np.concatenate([d.xpos[b], d.xquat[b]]))
         if self.renderer is not None:
-            self.renderer.snapshot()  # rendered in batches; collected in frames()
+            self.renderer.snapshot()  # rendered in batches, delivered as each batch renders
             self._cameras.append((self.renderer.camera_K(), self.renderer.camera_T_world()))
+            self._deliver(flush=False)
         if self.on_frame is not None:
             self.on_frame(len(self.labels) - 1)
 
@@ -654,7 +670,8 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
               on_frame: Callable[[int], None] | None = None,
               on_tick: Callable[[SutureScript], None] | None = None,
               after_build: Callable[[SurgicalScene], None] | None = None,
-              before_frame: Callable[[SurgicalScene, int], None] | None = None) -> TrialResult:
+              before_frame: Callable[[SurgicalScene, int], None] | None = None,
+              frame_sink: Callable[[list[dict[str, np.ndarray]]], None] | None = None) -> TrialResult:
     """Generate one trial: run the script, record kinematics, events and labels (and images).
 
     Parameters
@@ -668,8 +685,9 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
         Render every frame at this size; None records no images.
     after_build : callable, optional
         ``after_build(scene)`` runs once the scene is compiled and reset (per-episode appearance).
-    before_frame : callable, optional
-        See :class:`SutureScript`.
+    before_frame, frame_sink : callable, optional
+        See :class:`SutureScript`. With a `frame_sink` the image arrays and cameras go there, not
+        into the result.
 
     Returns
     -------
@@ -692,7 +710,7 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     renderer = Renderer(scene, *image_size, modalities=modalities) if image_size else None
     try:
         script = SutureScript(scene, task, seed, renderer=renderer, on_frame=on_frame, on_tick=on_tick,
-                              before_frame=before_frame)
+                              before_frame=before_frame, frame_sink=frame_sink)
         script.run()
         frames = script.frames()
     finally:

@@ -195,9 +195,12 @@ class Renderer:
         if self._pending == self.batch:
             self._render_pending()
 
-    def collect(self) -> list[dict[str, np.ndarray]]:
-        """Every frame snapshotted since the last collect, in order (as :meth:`render` returns them)."""
-        if self._pending:
+    def collect(self, flush: bool = True) -> list[dict[str, np.ndarray]]:
+        """The frames snapshotted and not yet collected, in order (as :meth:`render` returns them).
+
+        With ``flush=False`` only those of full batches already rendered; the rest stay pending.
+        """
+        if flush and self._pending:
             self._render_pending()
         out, self._done = self._done, []
         return out

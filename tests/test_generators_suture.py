@@ -160,3 +160,25 @@ def test_bad_task_specs_are_clear_errors():
         TaskSpec(fps=30, control_hz=100)
     with pytest.raises(ValueError, match="unknown state"):
         TaskSpec(durations={"S99": 1.0})
+
+
+def test_frame_sink_gets_the_frames_batch_by_batch_while_the_trial_runs():
+    """With a frame sink, images leave the trial as each render batch completes (so a long trial
+    never holds them all) and equal the frames run_trial returns without one."""
+    task = TaskSpec(technique="left_to_right", surgeon="surgeon_b", n_throws=1, duration_scale=0.15)
+    recorded, deliveries, streamed = [], [], []
+
+    def sink(frames):
+        deliveries.append((len(frames), len(recorded)))
+        streamed.extend(frames)
+
+    res = run_trial(task, seed=2, image_size=(32, 24), frame_sink=sink, on_frame=recorded.append)
+    ref = run_trial(task, seed=2, image_size=(32, 24))
+    n = len(ref.arrays["time"])
+    assert "rgb" not in res.arrays and "camera_K" not in res.arrays and len(streamed) == n
+    assert len(deliveries) >= 3, n  # the trial is long enough for several batches
+    assert [k for k, _ in deliveries[:-1]] == [16] * (len(deliveries) - 1)  # full batches during the run
+    assert all(seen < n for _, seen in deliveries[:-2])
+    for key in ("rgb", "mask", "depth", "camera_K", "camera_T_world"):
+        np.testing.assert_array_equal(np.stack([f[key] for f in streamed]), ref.arrays[key], err_msg=key)
+    np.testing.assert_array_equal(res.arrays["kinematics"], ref.arrays["kinematics"])
