@@ -431,6 +431,26 @@ def _jsonable(x):
 
 # -- the writer ------------------------------------------------------------------------------------
 
+def read_header(root: Path, error: type[Exception] = SpecError) -> dict:
+    """The ``dataset.json`` of the dataset at `root`, checked: the folder exists, the header parses,
+    and its format version is :data:`FORMAT_VERSION`. Otherwise raises `error` (each layer passes its
+    own error type) with a one-line message that names the fix."""
+    root = Path(root)
+    if not root.is_dir():
+        raise error(f"dataset {root} not found; generate one with `stise generate --out {root}`")
+    head = root / "dataset.json"
+    if not head.is_file():
+        raise error(f"{root} has no dataset.json: not a StiseBench dataset (or generation never started)")
+    try:
+        header = json.loads(head.read_text())
+    except json.JSONDecodeError as e:
+        raise error(f"{head} is corrupt (line {e.lineno}: {e.msg}); regenerate the dataset") from None
+    version = header.get("format_version")
+    if version != FORMAT_VERSION:
+        raise error(f"{root} is format version {version!r}; this StiseBench reads version {FORMAT_VERSION}")
+    return header
+
+
 def dataset_header(spec: DatasetSpec) -> dict:
     """Contents of dataset.json."""
     from generators.states import STATES

@@ -294,20 +294,9 @@ class _Episode:
 
 
 def _open_dataset(data: Path) -> tuple[dict, list[_Episode]]:
-    from generators.dataset import FORMAT_VERSION
+    from generators.dataset import read_header
 
-    if not data.is_dir():
-        raise ExportError(f"dataset {data} not found; generate one with `stise generate --out {data}`")
-    head = data / "dataset.json"
-    if not head.is_file():
-        raise ExportError(f"{data} has no dataset.json: not a StiseBench dataset")
-    try:
-        header = json.loads(head.read_text())
-    except json.JSONDecodeError as e:
-        raise ExportError(f"{head} is corrupt (line {e.lineno}: {e.msg}); regenerate the dataset") from None
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ExportError(f"{data} is format version {header.get('format_version')!r}; "
-                          f"this exporter reads version {FORMAT_VERSION}")
+    header = read_header(data, ExportError)
     columns = header.get("kinematics_columns", [])
     missing = [c for c in PSM_COLUMNS if c not in columns]
     if missing:

@@ -25,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from generators.dataset import read_header  # the dataset format's owner checks its header
 from stisenet.trial import Trial
-
-FORMAT_VERSION = 1
 
 
 class DatasetError(ValueError):
@@ -146,18 +145,7 @@ def open_dataset(uri: str | Path, *, split: str | Sequence[str] | None = None,
 
         return _filter_trials(read_generic(uri[len("generic:"):]), split, where)
     root = Path(uri)
-    if not root.exists():
-        raise DatasetError(f"dataset {root} not found; generate one with `stise generate --out {root}`")
-    head = root / "dataset.json"
-    if not head.exists():
-        raise DatasetError(f"{root} has no dataset.json: not a StiseBench dataset (or generation never started)")
-    try:
-        header = json.loads(head.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{head} is corrupt (line {e.lineno}: {e.msg}); regenerate the dataset") from None
-    version = header.get("format_version")
-    if version != FORMAT_VERSION:
-        raise DatasetError(f"{root} is format version {version!r}; this StiseBench reads version {FORMAT_VERSION}")
+    header = read_header(root, DatasetError)
     index_path = root / "index.jsonl"
     index = _read_index(index_path) if index_path.exists() else []
     for rec in index:
