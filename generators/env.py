@@ -127,7 +127,7 @@ from generators.states import MEAN_DURATIONS  # noqa: E402
 from generators.styles import get_technique  # noqa: E402
 from generators.suture import SutureScript, TaskSpec, scene_config_for  # noqa: E402
 from sim.ik import UnreachableError  # noqa: E402
-from sim.motion import MotionController  # noqa: E402
+from sim.motion import MotionController, rotation_matrix, slerp  # noqa: E402
 from sim.recorder import EVENT_NAMES, Recorder, kinematics_columns  # noqa: E402
 from sim.render import MASK_CLASSES, Renderer  # noqa: E402
 from sim.scene import ECM, JAW_OPEN_MAX, PSMS, SceneConfig, SurgicalScene  # noqa: E402
@@ -367,7 +367,7 @@ class SuturingEnv(gym.Env):
             sc.set_gripper(arm, float(np.clip(block[6], 0.0, JAW_OPEN_MAX)))
             if np.any(block[:6] != 0.0):
                 p0, R0 = self._setpoint[arm]
-                goals[arm] = (p0 + block[:3], Rotation.from_rotvec(block[3:6]).as_matrix() @ R0)
+                goals[arm] = (p0 + block[:3], rotation_matrix(block[3:6]) @ R0)
         d_ecm = clipped[2 * _N_PSM:]
         if np.any(d_ecm != 0.0):
             goals[ECM] = (self._setpoint[ECM][0] + d_ecm, None)
@@ -383,8 +383,8 @@ class SuturingEnv(gym.Env):
             if arm == ECM:
                 q1[3] = q0[3]
             p0, R0 = self._setpoint[arm]
-            slerp = None if R1 is None else _slerp(R0, R1)
-            plans[arm] = (q0, q1, p0, p1, slerp)
+            turn = None if R1 is None else slerp(R0, R1)
+            plans[arm] = (q0, q1, p0, p1, turn)
 
         tip0 = self._tip_world()
         target0 = self._current_target()
@@ -393,9 +393,9 @@ class SuturingEnv(gym.Env):
         n = self.ticks_per_step
         for k in range(1, n + 1):
             s = k / n
-            for arm, (q0, q1, p0, p1, slerp) in plans.items():
+            for arm, (q0, q1, p0, p1, turn) in plans.items():
                 pos = (1.0 - s) * p0 + s * p1
-                rot = None if slerp is None else slerp(s)
+                rot = None if turn is None else turn(s)
                 try:
                     mc.command(arm, pos, rot)
                 except UnreachableError:  # a reachable goal through an unreachable path: go in joint space
@@ -407,8 +407,8 @@ class SuturingEnv(gym.Env):
             e, c = self._update_throw()
             entered_now |= e
             completed_now |= c
-        for arm, (_, _, _, p1, slerp) in plans.items():
-            self._setpoint[arm] = (p1.copy(), None if slerp is None else slerp(1.0))
+        for arm, (_, _, _, p1, turn) in plans.items():
+            self._setpoint[arm] = (p1.copy(), None if turn is None else turn(1.0))
         self._frame += 1
 
         reward = 0.0
@@ -535,13 +535,6 @@ class SuturingEnv(gym.Env):
             return False
         z = self.scene.data.xpos[self.scene.needle_body][2] - self.scene.config.tissue_pos[2]
         return bool(z < -(self.scene.config.tissue_size[2] + 0.005))
-
-
-def _slerp(R0: np.ndarray, R1: np.ndarray):
-    """``s -> rotation`` from R0 to R1 along the shortest arc."""
-    r0 = Rotation.from_matrix(R0)
-    rel = (Rotation.from_matrix(R1) * r0.inv()).as_rotvec()
-    return lambda s: R1 if s >= 1.0 else (Rotation.from_rotvec(s * rel) * r0).as_matrix()
 
 
 # -- the scripted surgeon as a policy ---------------------------------------------------------------

@@ -33,13 +33,12 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from generators.seeding import stream
 from generators.states import MEAN_DURATIONS, STATE_CODES, STATE_NAMES, state_id
 from generators.styles import SurgeonStyle, Technique, get_surgeon, get_technique
 from sim.ik import UnreachableError, look_at_position
-from sim.motion import MotionController, grasp_pose
+from sim.motion import MotionController, grasp_pose, rotation_matrix, slerp
 from sim.recorder import Recorder
 from sim.render import Renderer
 from sim.scene import SceneConfig, SurgicalScene
@@ -138,7 +137,7 @@ class Throw:
 
     def needle_pose(self, theta: float, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Needle pose after turning by `theta` about its normal through the drive centre."""
-        R = self.frame @ Rotation.from_rotvec([0.0, 0.0, -theta]).as_matrix()
+        R = self.frame @ rotation_matrix([0.0, 0.0, -theta])
         return self.centre + np.array([0.0, 0.0, lift]), R
 
     def handoff_pose(self, s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +150,7 @@ def _drive_geometry(cfg: SceneConfig, e: np.ndarray, x: np.ndarray, tilt: float)
     r, b = cfg.needle_radius, cfg.bite
     h = np.sqrt(r * r - b * b)
     axis = (x - e) / np.linalg.norm(x - e)
-    Rt = Rotation.from_rotvec(axis * tilt).as_matrix()
+    Rt = rotation_matrix(axis * tilt)
     c = 0.5 * (e + x) + Rt @ np.array([0.0, 0.0, h])
     u = (e - c) / r
     n = np.cross(axis, Rt @ np.array([0.0, 0.0, 1.0]))  # normal of the (tilted) plane through e, x
@@ -265,8 +264,8 @@ def invert(rel: tuple[np.ndarray, np.ndarray]):
 def bezier_path(p0, R0, p1, R1, bulge: np.ndarray) -> Callable[[float], tuple[np.ndarray, np.ndarray]]:
     """Quadratic Bezier from p0 to p1 through the chord midpoint displaced by `bulge`; slerped rotation."""
     mid = 0.5 * (np.asarray(p0) + np.asarray(p1)) + bulge
-    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
-    return lambda s: ((1 - s) ** 2 * p0 + 2 * s * (1 - s) * mid + s * s * p1, slerp(s).as_matrix())
+    rot = slerp(R0, R1)
+    return lambda s: ((1 - s) ** 2 * p0 + 2 * s * (1 - s) * mid + s * s * p1, rot(s))
 
 
 # -- the script ------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from sim.ik import IKSolver, UnreachableError
 from sim.scene import ARMS, ECM, SurgicalScene
@@ -24,11 +23,43 @@ def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
     return s ** 3 * (10.0 - 15.0 * s + 6.0 * s ** 2)
 
 
+def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (axis times angle, radians).
+
+    >>> np.round(rotation_matrix([0.0, 0.0, np.pi / 2]) @ [1.0, 0.0, 0.0], 12)
+    array([0., 1., 0.])
+    """
+    v = np.asarray(rotvec, float)
+    angle = float(np.sqrt(v @ v))
+    if angle < 1e-15:
+        return np.eye(3)
+    q, R = np.empty(4), np.empty(9)
+    mujoco.mju_axisAngle2Quat(q, v / angle, angle)
+    mujoco.mju_quat2Mat(R, q)
+    return R.reshape(3, 3)
+
+
+def slerp(R0: np.ndarray, R1: np.ndarray) -> Callable[[float], np.ndarray]:
+    """Path ``s -> rotation`` from R0 (s <= 0) to R1 (s >= 1) along the shortest arc, at constant
+    angular speed in ``s``.
+
+    >>> R1 = rotation_matrix([0.0, 0.0, 1.0])
+    >>> path = slerp(np.eye(3), R1)
+    >>> bool(np.allclose(path(0.5) @ path(0.5), R1)), bool(np.array_equal(path(1.0), R1))
+    (True, True)
+    """
+    R0, R1 = np.array(R0, float), np.array(R1, float)
+    q, w = np.empty(4), np.empty(3)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R0.T @ R1).ravel())
+    mujoco.mju_quat2Vel(w, q, 1.0)  # rotation vector of R0^T R1 (the shorter way round)
+    return lambda s: R0.copy() if s <= 0.0 else R1.copy() if s >= 1.0 else R0 @ rotation_matrix(s * w)
+
+
 def _line(p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray):
     """Path ``s -> pose`` from one pose to another: straight position, slerped rotation."""
-    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
+    rot = slerp(R0, R1)
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-    return lambda s: ((1 - s) * p0 + s * p1, slerp(s).as_matrix())
+    return lambda s: ((1 - s) * p0 + s * p1, rot(s))
 
 
 class MotionController:
@@ -155,4 +186,4 @@ def grasp_pose(point: np.ndarray, wire_dir: np.ndarray, approach: np.ndarray,
     return np.asarray(point, float) + grasp_offset * z, R
 
 
-__all__ = ["MotionController", "UnreachableError", "grasp_pose", "min_jerk"]
+__all__ = ["MotionController", "UnreachableError", "grasp_pose", "min_jerk", "rotation_matrix", "slerp"]
