@@ -1,8 +1,10 @@
 """Off-screen rendering of the endoscope view: RGB, segmentation masks, metric depth.
 
-One :class:`Renderer` wraps one ``mujoco.Renderer`` (one OpenGL context); create it once per
-process, after the process starts (worker processes must not inherit a context). The backend
-is chosen by ``MUJOCO_GL`` (default here: ``egl``; Mesa's llvmpipe on a CPU-only machine).
+A :class:`Renderer` holds one MuJoCo rendering context (the model's meshes, textures and an
+off-screen framebuffer) for one scene; the OpenGL context under it is made once per thread and
+process and shared by every Renderer made there, so a worker that renders episode after episode
+sets up OpenGL once. The backend is chosen by ``MUJOCO_GL`` (default here: ``egl``; Mesa's
+llvmpipe on a CPU-only machine).
 
 Camera conventions (as written to datasets):
 
@@ -16,6 +18,7 @@ A world point ``p`` lands at ``(u, v) = (K @ (T @ [p, 1])[:3]) / z``.
 from __future__ import annotations
 
 import os
+import threading
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -53,6 +56,28 @@ def geom_classes(scene: SurgicalScene) -> np.ndarray:
         elif root.startswith(PSMS[1] + "/"):
             out[g] = 3
     return out
+
+
+_GL = threading.local()  # .contexts {(width, height): GLContext} of this thread, .pid their process
+_FORKED: list[dict] = []
+
+
+def _gl_context(width: int, height: int) -> mujoco.GLContext:
+    """This thread's OpenGL context for off-screen buffers of `width` x `height`, made current.
+
+    Made on first use and kept for the life of the thread: a fresh context costs llvmpipe about
+    75 ms of set-up (shader compilation) before its first frame, once per episode otherwise. A
+    context inherited through ``fork`` is never used (the child makes its own).
+    """
+    if getattr(_GL, "pid", None) != os.getpid():
+        if hasattr(_GL, "contexts"):
+            _FORKED.append(_GL.contexts)  # the parent's: keep them referenced, never free them here
+        _GL.contexts, _GL.pid = {}, os.getpid()
+    gl = _GL.contexts.get((width, height))
+    if gl is None:
+        gl = _GL.contexts[(width, height)] = mujoco.GLContext(width, height)
+    gl.make_current()
+    return gl
 
 
 class Renderer:
@@ -105,8 +130,7 @@ class Renderer:
         buf_w, buf_h = int(m.vis.global_.offwidth), int(m.vis.global_.offheight)
         self._cols = buf_w // self.width
         self.batch = int(min(batch, self._cols * (buf_h // self.height)))
-        self._gl = mujoco.GLContext(buf_w, buf_h)
-        self._gl.make_current()
+        self._gl = _gl_context(buf_w, buf_h)
         self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
@@ -127,12 +151,11 @@ class Renderer:
     _ctx: mujoco.MjrContext | None = None  # so that close() is safe if __init__ failed early
 
     def close(self) -> None:
-        """Free the GL resources (the MuJoCo context first, while its GL context is current)."""
+        """Free this renderer's GL resources (the thread's OpenGL context stays, for the next one)."""
         if self._ctx is not None:
             self._gl.make_current()
             self._ctx.free()
             self._ctx = None
-            self._gl.free()
 
     def __del__(self) -> None:
         try:
@@ -225,6 +248,7 @@ class Renderer:
             return img[r * h:(r + 1) * h, c * w:(c + 1) * w]
 
         self._gl.make_current()
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)  # another renderer may have bound its own
         if "rgb" in self.modalities:
             draw(segment=False)
             buf = np.empty((H, W, 3), np.uint8)

@@ -169,6 +169,32 @@ def test_batched_snapshots_match_a_plain_renderer_frame_by_frame():
     assert len({f["mask"].tobytes() for f in batched}) == len(poses)  # each tile is its own state
 
 
+def test_renderers_of_a_thread_share_one_gl_context_and_keep_their_own_framebuffers():
+    """Episode after episode a worker makes a renderer per scene: all use the thread's one OpenGL
+    context, interleaving two leaves each one's frames as they are alone, and closing one leaves the
+    context to the next (a new thread gets its own)."""
+    import threading
+
+    a, b = SurgicalScene(), SurgicalScene()
+    b.step(40)
+    with Renderer(a, 64, 48) as ra:
+        alone = ra.render()
+    with Renderer(a, 64, 48) as ra, Renderer(b, 32, 32) as rb:
+        assert ra._gl is rb._gl
+        first_b = rb.render()
+        again = ra.render()
+    for key in alone:
+        np.testing.assert_array_equal(again[key], alone[key], err_msg=key)
+    with Renderer(b, 32, 32) as rb2:
+        np.testing.assert_array_equal(rb2.render()["mask"], first_b["mask"])
+        gl = rb2._gl
+    other = []
+    t = threading.Thread(target=lambda: other.append(Renderer(a, 16, 16)._gl))
+    t.start()
+    t.join()
+    assert other[0] is not gl
+
+
 def test_doctests():
     import doctest
 
