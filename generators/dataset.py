@@ -25,6 +25,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -325,21 +326,34 @@ def episode_setup(spec: DatasetSpec, plan: EpisodePlan):
 class _FrameWriter:
     """Frame sink of :func:`generate_episode`: applies the image nuisances to each frame's RGB,
     stores depth as float16, and appends whole chunks of frames to the episode's zarr arrays as
-    the frames arrive, so an episode's images are never all in memory at once."""
+    the frames arrive, so an episode's images are never all in memory at once.
 
-    def __init__(self, group, chunk: int, values: dict, seed: int):
+    With `background`, a batch is corrupted and written on a writer thread while the trial goes on
+    (at most one batch in flight; its errors surface at the next batch or at :meth:`close`).
+    """
+
+    def __init__(self, group, chunk: int, values: dict, seed: int, background: bool = False):
         self.group, self.chunk, self.values, self.seed = group, chunk, values, seed
         self.n = 0
         self.buffers: dict[str, list[np.ndarray]] = {}
         self.arrays: dict = {}
         self.cameras: dict[str, list[np.ndarray]] = {"camera_K": [], "camera_T_world": []}
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="stise-writer") if background else None
+        self._job = None
 
     def __call__(self, frames: list[dict[str, np.ndarray]]) -> None:
-        from generators import nuisance as nz
-
         for f in frames:
             for key in self.cameras:
                 self.cameras[key].append(f.pop(key))
+        if self._pool is None:
+            return self._add(frames)
+        self._wait()
+        self._job = self._pool.submit(self._add, frames)
+
+    def _add(self, frames: list[dict[str, np.ndarray]]) -> None:
+        from generators import nuisance as nz
+
+        for f in frames:
             if "rgb" in f:
                 f["rgb"] = nz.corrupt_image(f["rgb"], self.values, self.seed, self.n)
             if "depth" in f:
@@ -349,10 +363,25 @@ class _FrameWriter:
             self.n += 1
         self._write(final=False)
 
+    def _wait(self) -> None:
+        job, self._job = self._job, None
+        if job is not None:
+            job.result()
+
     def close(self) -> dict[str, np.ndarray]:
         """Write the last partial chunks; return the camera arrays (empty without images)."""
-        self._write(final=True)
+        try:
+            self._wait()
+            self._write(final=True)
+        finally:
+            self.abort()
         return {k: np.stack(v) for k, v in self.cameras.items()} if self.n else {}
+
+    def abort(self) -> None:
+        """Stop the writer thread (after the batch it is on); nothing more is written."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
     def _write(self, final: bool) -> None:
         for key, buf in self.buffers.items():
@@ -360,8 +389,10 @@ class _FrameWriter:
                 block = np.stack(buf[:self.chunk])
                 del buf[:self.chunk]
                 if key not in self.arrays:
+                    # Image chunks are never all fill value: write_empty_chunks spares zarr's scan of each.
                     self.arrays[key] = self.group.create_array(
-                        key, shape=(0,) + block.shape[1:], chunks=(self.chunk,) + block.shape[1:], dtype=block.dtype)
+                        key, shape=(0,) + block.shape[1:], chunks=(self.chunk,) + block.shape[1:], dtype=block.dtype,
+                        config={"write_empty_chunks": True})
                 self.arrays[key].append(block, axis=0)
 
 
@@ -386,9 +417,11 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
     tmp = final.parent / f".tmp-{plan.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
+    writer = None
     try:
         group = zarr.open_group(str(tmp / "data.zarr"), mode="w")
-        writer = _FrameWriter(group, spec.chunk_frames, values, plan.seed)
+        # With a core to spare, the image corruptions and zarr writes run beside the trial.
+        writer = _FrameWriter(group, spec.chunk_frames, values, plan.seed, background=thread_budget() >= 2)
         res = run_trial(task, plan.seed, scene_config=cfg,
                         image_size=(spec.image.width, spec.image.height) if images else None,
                         modalities=spec.image.modalities,
@@ -412,6 +445,8 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
         (tmp / "meta.json").write_text(json.dumps(_jsonable(meta), indent=1))
         os.replace(tmp, final)
     except BaseException:
+        if writer is not None:
+            writer.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return index_line(meta)
@@ -573,13 +608,24 @@ def _cpu_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+_THREADS: int | None = None  # this process's thread budget, once limit_threads() has set one
+
+
+def thread_budget() -> int:
+    """Threads this process may keep busy: what :func:`limit_threads` set, else every core it may use."""
+    return _THREADS if _THREADS is not None else _cpu_count()
+
+
 def limit_threads(threads: int) -> None:
     """Cap this process's library threads at `threads` (set in every worker, before its first render).
 
     llvmpipe's rasteriser and OpenCV's filters each start one thread per core by default, so N
     workers on N cores would run N x N threads. ``LP_NUM_THREADS`` and ``OPENCV_FOR_THREADS_NUM``
-    set by the user win.
+    set by the user win. With a budget of 2 or more, an episode's image corruptions and writes
+    also run on a thread of their own, beside its simulation and rendering.
     """
+    global _THREADS
+    _THREADS = max(1, int(threads))
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # read when the first GL context is made
     if "OPENCV_FOR_THREADS_NUM" not in os.environ:
         import cv2

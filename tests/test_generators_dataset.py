@@ -1,5 +1,6 @@
 """Dataset generation: format, reader, determinism, kill-and-resume, Ray, bad input."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
 from generators.dataset import SCHEMA, load_spec, plan_episodes, write_dataset
 from stisebench.cli import main
@@ -203,6 +205,35 @@ def test_splits_by_surgeon_hold_out_whole_surgeons():
     plans = plan_episodes(spec)
     for p in plans:
         assert p.split == {"surgeon_d": "val", "surgeon_e": "test"}.get(p.surgeon, "train")
+
+
+def test_background_writer_writes_what_the_inline_writer_writes_and_its_errors_surface(tmp_path, monkeypatch):
+    """With a thread budget of 2 the image corruptions and writes run on a writer thread: the same
+    arrays as inline; an error there fails the episode, which leaves no files behind."""
+    from generators import dataset
+    from generators import nuisance as nz
+
+    spec = load_spec(preset="tiny", overrides={"nuisance": {"image.noise": {"severity": 3}}})
+    plan = plan_episodes(spec)[0]
+    for budget in (1, 2):
+        monkeypatch.setattr(dataset, "_THREADS", budget)
+        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / f"b{budget}"))
+    a, b = (zarr.open_group(str(tmp_path / f"b{k}" / "episodes" / plan.id / "data.zarr"), mode="r") for k in (1, 2))
+    assert sorted(a.array_keys()) == sorted(b.array_keys())
+    for key in a.array_keys():
+        assert a[key][:].tobytes() == b[key][:].tobytes(), key
+
+    corrupt = nz.corrupt_image
+
+    def failing(rgb, values, seed, index):
+        if index == 20:
+            raise RuntimeError("disk on fire")
+        return corrupt(rgb, values, seed, index)
+
+    monkeypatch.setattr(nz, "corrupt_image", failing)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"))
+    assert list((tmp_path / "failed" / "episodes").iterdir()) == []
 
 
 def test_worker_thread_caps_leave_user_settings_alone():
