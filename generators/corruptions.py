@@ -63,10 +63,9 @@ def _scale(rgb: np.ndarray) -> float:
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
-    """Round to nearest and saturate to uint8 (in place on the float array `img`)."""
-    np.rint(img, out=img)
-    np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8)
+    """Round half to even and saturate to uint8 (clamps the float array `img` at 0 in place)."""
+    np.maximum(img, 0, out=img)
+    return cv2.convertScaleAbs(img)  # rounds half to even, as np.rint, and saturates at 255
 
 
 def gaussian_blur(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -84,7 +83,7 @@ def gaussian_blur(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np
     s = sigma * _scale(rgb)
     if s <= 0:
         return rgb.copy()
-    return _to_uint8(cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), s, borderType=cv2.BORDER_REFLECT))
+    return cv2.GaussianBlur(rgb, (0, 0), s, borderType=cv2.BORDER_REFLECT)  # OpenCV's bit-exact 8-bit path
 
 
 def motion_kernel(length: float, angle: float) -> np.ndarray:
@@ -114,8 +113,8 @@ def motion_blur(rgb: np.ndarray, length: float, rng: np.random.Generator) -> np.
     n = length * _scale(rgb)
     if n <= 0:
         return rgb.copy()
-    return _to_uint8(cv2.filter2D(rgb.astype(np.float32), -1, motion_kernel(n, angle),
-                                  borderType=cv2.BORDER_REFLECT))
+    # 8-bit in and out: OpenCV filters in float and rounds to nearest, as a float round trip would
+    return cv2.filter2D(rgb, -1, motion_kernel(n, angle), borderType=cv2.BORDER_REFLECT)
 
 
 def sensor_noise(rgb: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
@@ -123,13 +122,15 @@ def sensor_noise(rgb: np.ndarray, std: float, rng: np.random.Generator) -> np.nd
 
     The noise variance at intensity ``I`` (8-bit) is ``std**2 * (0.25 + 0.75 * I / 255)``: read noise
     of ``std / 2`` and a shot-noise part (Gaussian approximation of Poisson) growing with the signal,
-    so `std` is the total noise standard deviation at full white.
+    so `std` is the total noise standard deviation at full white. The standard-normal draws are
+    made by inverse transform from uniform 16-bit integers (:func:`normal_table`), several times
+    cheaper than ``Generator.standard_normal`` and, once rounded to 8 bits, indistinguishable.
     """
     check_rgb(rgb)
-    sd = _noise_sd(float(std)).take(rgb)  # per-pixel std from a 256-entry table, (H, W, 3) float32
-    sd *= rng.standard_normal(rgb.shape, dtype=np.float32)
-    sd += rgb
-    return _to_uint8(sd)
+    z = normal_table().take(rng.integers(0, 1 << 16, rgb.shape, dtype=np.uint16))  # (H, W, 3) float32
+    z *= _noise_sd(float(std)).take(rgb)  # per-pixel std from a 256-entry table
+    z += rgb
+    return _to_uint8(z)
 
 
 @functools.lru_cache(maxsize=64)
@@ -138,11 +139,53 @@ def _noise_sd(std: float) -> np.ndarray:
     return (std * np.sqrt(0.25 + 0.75 * levels / 255.0)).astype(np.float32)
 
 
+@functools.cache
+def normal_table() -> np.ndarray:
+    """Standard-normal quantiles at the 65536 probabilities ``(k + 0.5) / 65536``, float32.
+
+    ``normal_table()[u]`` for a uniform 16-bit integer ``u`` is a standard-normal draw by inverse
+    transform, quantised to 2**-16 in probability: its tails end at +-4.33 and its variance is
+    within 1e-3 of 1.
+
+    >>> z = normal_table()
+    >>> z.shape, bool(abs(z.mean()) < 1e-6), bool(abs(z.var() - 1) < 1e-3)
+    ((65536,), True, True)
+    """
+    from scipy.special import ndtri
+
+    table = ndtri((np.arange(1 << 16) + 0.5) / (1 << 16)).astype(np.float32)
+    table.flags.writeable = False
+    return table
+
+
 def smooth_field(rng: np.random.Generator, height: int, width: int, cells: int = 4) -> np.ndarray:
-    """A spatially smooth random field in [0, 1], shape (height, width): a `cells` x `cells` grid of
-    uniform values, bicubically upsampled."""
+    """A spatially smooth random field in [0, 1], shape (height, width) float32: a `cells` x `cells`
+    grid of uniform values, bicubically upsampled (OpenCV's ``INTER_CUBIC`` weights, applied as two
+    small matrix products)."""
     grid = rng.uniform(0.0, 1.0, (cells, cells)).astype(np.float32)
-    return np.clip(cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
+    field = _cubic_upsampling(height, cells) @ grid @ _cubic_upsampling(width, cells).T
+    return np.clip(field, 0.0, 1.0, out=field)
+
+
+@functools.lru_cache(maxsize=32)
+def _cubic_upsampling(n_out: int, n_in: int) -> np.ndarray:
+    """(n_out, n_in) float32 matrix of bicubic resampling from `n_in` to `n_out` samples, as
+    ``cv2.resize(..., interpolation=cv2.INTER_CUBIC)``: pixel centres aligned, Keys' kernel with
+    a = -0.75, borders replicated."""
+    a = -0.75
+    f = (np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5
+    s = np.floor(f)
+    x = f - s
+    w = np.stack([((a * (x + 1) - 5 * a) * (x + 1) + 8 * a) * (x + 1) - 4 * a,
+                  ((a + 2) * x - (a + 3)) * x * x + 1,
+                  ((a + 2) * (1 - x) - (a + 3)) * (1 - x) * (1 - x) + 1], axis=1)
+    w = np.concatenate([w, 1.0 - w.sum(axis=1, keepdims=True)], axis=1)
+    taps = np.clip(s[:, None].astype(int) + np.arange(-1, 3), 0, n_in - 1)
+    m = np.zeros((n_out, n_in))
+    np.add.at(m, (np.repeat(np.arange(n_out), 4), taps.ravel()), w.ravel())
+    m = m.astype(np.float32)
+    m.flags.writeable = False
+    return m
 
 
 def haze(rgb: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarray:
@@ -153,10 +196,12 @@ def haze(rgb: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarra
     """
     check_rgb(rgb)
     h, w = rgb.shape[:2]
-    alpha = np.clip(density * (0.7 + 0.6 * smooth_field(rng, h, w)), 0.0, 1.0)[..., None]
-    colour = 255.0 * rng.uniform(0.82, 0.95) * np.array([1.0, 0.98, 0.95], np.float32)
+    keep = 1.0 - np.clip(density * (0.7 + 0.6 * smooth_field(rng, h, w)), 0.0, 1.0)  # 1 - opacity
+    colour = tuple(float(c) for c in 255.0 * rng.uniform(0.82, 0.95) * np.array([1.0, 0.98, 0.95], np.float32))
     x = rgb.astype(np.float32)
-    x += alpha * (colour - x)  # = x (1 - alpha) + alpha colour
+    cv2.subtract(x, colour + (0.0,), dst=x)         # x (1 - alpha) + alpha colour = colour + (x - colour) keep
+    cv2.multiply(x, cv2.merge([keep] * 3), dst=x)
+    cv2.add(x, colour + (0.0,), dst=x)
     return _to_uint8(x)
 
 
@@ -164,18 +209,19 @@ def glare(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndar
     """Specular glare: a few additive white Gaussian spots, preferably on already bright pixels.
 
     Spot centres are drawn with probability proportional to luminance**4 (highlights on wet tissue
-    and metal), 2-5 spots a frame with radii of 1.5-5 % of the shorter edge; each adds up to
-    ``strength * 255`` at its centre (overlaps saturate at that). A spot is evaluated within
-    :data:`_GLARE_EXTENT` radii of its centre, where it has fallen below 1e-4 of its peak.
+    and metal; Rec. 709 luminance rounded to 8 bits), 2-5 spots a frame with radii of 1.5-5 % of the
+    shorter edge; each adds up to ``strength * 255`` at its centre (overlaps saturate at that). A
+    spot is evaluated within :data:`_GLARE_EXTENT` radii of its centre, where it has fallen below
+    1e-4 of its peak, and pixels outside every spot's window are returned unchanged.
     """
     check_rgb(rgb)
     h, w = rgb.shape[:2]
-    lum = rgb.reshape(-1, 3) @ (_LUMA / 255.0)
-    p = lum.astype(np.float64) ** 4 + 1e-6
     n = int(rng.integers(_GLARE_SPOTS[0], _GLARE_SPOTS[1] + 1))
-    centres = rng.choice(h * w, size=n, p=p / p.sum())
+    cdf = np.cumsum(_GLARE_WEIGHT.take(cv2.transform(rgb, _LUMA[None]).ravel()))  # luminance, 8-bit
+    centres = cdf.searchsorted(rng.random(n) * cdf[-1], side="right")  # inverse transform
     radii = rng.uniform(*_GLARE_RADIUS, n) * min(h, w)
     spots = np.zeros((h, w), np.float32)
+    box = [h, 0, w, 0]  # y0, y1, x0, x1 of the union of the spots' windows
     for c, r in zip(centres, radii):
         cy, cx = divmod(int(c), w)
         e = int(np.ceil(_GLARE_EXTENT * r))
@@ -183,9 +229,19 @@ def glare(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndar
         gy = np.exp(-((np.arange(y0, y1, dtype=np.float32) - cy) ** 2) / np.float32(2.0 * r * r))
         gx = np.exp(-((np.arange(x0, x1, dtype=np.float32) - cx) ** 2) / np.float32(2.0 * r * r))
         spots[y0:y1, x0:x1] += np.outer(gy, gx)  # separable Gaussian
-    x = rgb.astype(np.float32)
-    x += (strength * 255.0) * np.minimum(spots, 1.0)[..., None]
-    return _to_uint8(x)
+        box = [min(box[0], y0), max(box[1], y1), min(box[2], x0), max(box[3], x1)]
+    ys, xs = slice(box[0], box[1]), slice(box[2], box[3])
+    x = rgb[ys, xs].astype(np.float32)
+    add = np.minimum(spots[ys, xs], 1.0)
+    add *= strength * 255.0
+    cv2.add(x, cv2.merge([add] * 3), dst=x)
+    out = rgb.copy()
+    out[ys, xs] = _to_uint8(x)
+    return out
+
+
+#: Glare centre weight of each 8-bit luminance: (L / 255)**4, plus a floor so dark frames still get spots.
+_GLARE_WEIGHT = (np.arange(256) / 255.0) ** 4 + 1e-6
 
 
 def jpeg(rgb: np.ndarray, quality: int, rng: np.random.Generator) -> np.ndarray:
@@ -202,16 +258,16 @@ def vignette(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.n
     corner distance (so the corners are scaled by ``1 - strength``); `rng` is unused."""
     check_rgb(rgb)
     h, w = rgb.shape[:2]
-    return _to_uint8(rgb * _vignette_gain(h, w, float(strength)))
+    return cv2.multiply(rgb, _vignette_gain(h, w, float(strength)), dtype=cv2.CV_8U)  # rounds half to even
 
 
 @functools.lru_cache(maxsize=16)
 def _vignette_gain(h: int, w: int, strength: float) -> np.ndarray:
-    """The gain map (H, W, 1) float32 of :func:`vignette` (the same for every frame of an episode)."""
+    """The gain map (H, W, 3) float32 of :func:`vignette` (the same for every frame of an episode)."""
     cy, cx = (h - 1) / 2, (w - 1) / 2
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rho2 = ((yy - cy) ** 2 + (xx - cx) ** 2) / max(cy * cy + cx * cx, 1.0)
-    gain = (1.0 - strength * rho2)[..., None].astype(np.float32)
+    gain = np.repeat((1.0 - strength * rho2)[..., None], 3, axis=2).astype(np.float32)
     gain.flags.writeable = False
     return gain
 

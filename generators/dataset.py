@@ -34,8 +34,9 @@ import numpy as np
 FORMAT_VERSION = 1
 #: Bumped whenever the same spec would give different arrays, so that resuming never mixes episodes
 #: of two generator versions in one dataset. 0.2.0: the thread has 8 links, not 16. 0.3.0: frames
-#: are rendered in batches of tiles, which moves a few anti-aliased edge pixels.
-GENERATOR_VERSION = "0.3.0"
+#: are rendered in batches of tiles, which moves a few anti-aliased edge pixels. 0.4.0: sensor noise
+#: draws its normal deviates by inverse transform from 16-bit integers, defocus blurs in 8 bits.
+GENERATOR_VERSION = "0.4.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.
 SCHEMA: dict[str, dict[str, str]] = {

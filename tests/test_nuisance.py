@@ -471,9 +471,10 @@ def test_windowed_glare_matches_full_frame_spots_and_vignette_gain_is_cached_rea
     # The same draws, with every spot evaluated over the whole frame.
     g = np.random.default_rng(9)
     h, w = rgb.shape[:2]
-    p = (rgb.reshape(-1, 3) @ (corruptions._LUMA / 255.0)).astype(np.float64) ** 4 + 1e-6
     n = int(g.integers(corruptions._GLARE_SPOTS[0], corruptions._GLARE_SPOTS[1] + 1))
-    centres = g.choice(h * w, size=n, p=p / p.sum())
+    luminance = np.clip(np.rint(rgb.astype(np.float64) @ corruptions._LUMA.astype(np.float64)), 0, 255).ravel()
+    p = (luminance / 255.0) ** 4 + 1e-6
+    centres = np.searchsorted(np.cumsum(p / p.sum()), g.random(n), side="right")
     radii = g.uniform(*corruptions._GLARE_RADIUS, n) * min(h, w)
     yy, xx = np.mgrid[0:h, 0:w]
     spots = sum(np.exp(-((yy - c // w) ** 2 + (xx - c % w) ** 2) / (2.0 * r * r)) for c, r in zip(centres, radii))
@@ -483,6 +484,21 @@ def test_windowed_glare_matches_full_frame_spots_and_vignette_gain_is_cached_rea
     gain = corruptions._vignette_gain(h, w, 0.5)
     assert not gain.flags.writeable and np.array_equal(a, corruptions.vignette(rgb, 0.5, None))
     np.testing.assert_array_equal(a[0, 0], np.rint(rgb[0, 0] * np.float32(0.5)))  # corners scaled by 1 - strength
+
+
+def test_sensor_noise_has_the_documented_signal_dependent_std_and_gaussian_tails():
+    from scipy.stats import norm
+
+    std = 12.0
+    for level in (40, 128, 215):
+        rgb = np.full((256, 256, 3), level, np.uint8)
+        d = corruptions.sensor_noise(rgb, std, np.random.default_rng(level)).astype(float) - level
+        sd = std * np.sqrt(0.25 + 0.75 * level / 255)
+        assert abs(d.mean()) < 0.05 * sd and d.std() == pytest.approx(sd, rel=0.02)
+        k = np.floor(2 * sd)  # two-sided tail beyond ~2 sd of the rounded noise: |N(0, sd)| > k + 0.5
+        assert np.mean(np.abs(d) > k) == pytest.approx(2 * norm.sf((k + 0.5) / sd), rel=0.06)
+    z = corruptions.normal_table()
+    assert not z.flags.writeable and np.all(np.diff(z) > 0) and z[0] == -z[-1]
 
 
 def test_corruption_doctests():
