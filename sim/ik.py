@@ -13,6 +13,7 @@ at the seed's value.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -124,26 +125,34 @@ class IKSolver:
         lo, hi = self.lower, self.upper
         q = np.clip(q, lo, hi)
         lam, w = 1e-4, self.rot_weight
+        m, d, site, adr = self.scene.model, self._data, self.arm.site, self.arm.qpos_adr
+        d.qpos[:] = self.scene.data.qpos  # the other joints stay as in the live data throughout
+        eye = np.eye(3 if rot is None else 6)
+        quat, vel = np.empty(4), np.empty(3)
 
-        def residual(qq):
-            p, R = self.forward(qq)
-            e = pos - p
+        def residual(qq):  # as forward(qq) then rotation_error(rot, R), without the copies
+            d.qpos[adr] = qq
+            mujoco.mj_kinematics(m, d)
+            e = pos - d.site_xpos[site]
             if rot is None:
                 return e, 0.0
-            er = rotation_error(rot, R)
-            return np.concatenate([e, w * er]), float(np.linalg.norm(er))
+            mujoco.mju_mat2Quat(quat, (rot @ d.site_xmat[site].reshape(3, 3).T).ravel())
+            mujoco.mju_quat2Vel(vel, quat, 1.0)
+            return np.concatenate([e, w * vel]), math.sqrt(vel @ vel)
 
         e, rerr = residual(q)
         for it in range(1, self.max_iters + 1):
-            if np.linalg.norm(e[:3]) < self.pos_tol and rerr < self.rot_tol:
+            if math.sqrt(e[:3] @ e[:3]) < self.pos_tol and rerr < self.rot_tol:
                 return q, e, rerr, it
-            jp, jr = self._jacobian()
+            jp, jr = self._jacobian()  # at q: the last residual evaluated was the accepted one
             J = jp if rot is None else np.vstack([jp, w * jr])
+            JJt = J @ J.T
+            norm = math.sqrt(e @ e)
             while True:
-                dq = J.T @ np.linalg.solve(J @ J.T + lam * np.eye(J.shape[0]), e)
+                dq = J.T @ np.linalg.solve(JJt + lam * eye, e)
                 q_new = np.clip(q + dq, lo, hi)
                 e_new, rerr_new = residual(q_new)
-                if np.linalg.norm(e_new) < np.linalg.norm(e):
+                if math.sqrt(e_new @ e_new) < norm:
                     q, e, rerr, lam = q_new, e_new, rerr_new, max(lam * 0.3, 1e-9)
                     break
                 lam *= 10.0
