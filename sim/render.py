@@ -131,9 +131,20 @@ class Renderer:
         self._cols = buf_w // self.width
         self.batch = int(min(batch, self._cols * (buf_h // self.height)))
         self._gl = _gl_context(buf_w, buf_h)
-        self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
-        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        # Two MuJoCo contexts: RGB into the model's multisampled framebuffer; the segmentation pass
+        # (ids drawn with multisampling off, so every sample of a pixel is the same) into a plain
+        # one, which spares it the 4x-sample fill and the resolve before the read-back.
+        self._ctx = self._seg_ctx = None
+        if "rgb" in self.modalities:
+            self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        if "mask" in self.modalities or "depth" in self.modalities:
+            samples = m.vis.quality.offsamples
+            m.vis.quality.offsamples = 0
+            try:
+                self._seg_ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+            finally:
+                m.vis.quality.offsamples = samples
+            self._seg_ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._option = mujoco.MjvOption()
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
@@ -149,13 +160,18 @@ class Renderer:
         self._depth_cd = (np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d)
 
     _ctx: mujoco.MjrContext | None = None  # so that close() is safe if __init__ failed early
+    _seg_ctx: mujoco.MjrContext | None = None
+    _closed = False
 
     def close(self) -> None:
         """Free this renderer's GL resources (the thread's OpenGL context stays, for the next one)."""
-        if self._ctx is not None:
+        contexts = [c for c in (self._ctx, self._seg_ctx) if c is not None]
+        self._ctx = self._seg_ctx = None
+        self._closed = True
+        if contexts:
             self._gl.make_current()
-            self._ctx.free()
-            self._ctx = None
+            for c in contexts:
+                c.free()
 
     def __del__(self) -> None:
         try:
@@ -210,7 +226,7 @@ class Renderer:
 
     def snapshot(self) -> None:
         """Keep the current visual state for the next batch (rendered when the batch is full)."""
-        if self._ctx is None:
+        if self._closed:
             raise RuntimeError("the renderer is closed")
         mujoco.mjv_updateScene(self.scene.model, self.scene.data, self._option, None, self._camera,
                                mujoco.mjtCatBit.mjCAT_ALL, self._slots[self._pending])
@@ -236,21 +252,21 @@ class Renderer:
         whole = mujoco.MjrRect(0, 0, W, H)
         frames: list[dict[str, np.ndarray]] = [{} for _ in range(n)]
 
-        def draw(segment: bool) -> None:
+        def draw(segment: bool, ctx: mujoco.MjrContext) -> None:
             for k in range(n):
                 flags = self._slots[k].flags
                 flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segment
                 flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segment
-                mujoco.mjr_render(tiles[k], self._slots[k], self._ctx)
+                mujoco.mjr_render(tiles[k], self._slots[k], ctx)
 
         def tile(img: np.ndarray, k: int) -> np.ndarray:  # img already flipped to top-down rows
             r, c = divmod(k, cols)
             return img[r * h:(r + 1) * h, c * w:(c + 1) * w]
 
         self._gl.make_current()
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)  # another renderer may have bound its own
         if "rgb" in self.modalities:
-            draw(segment=False)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+            draw(segment=False, ctx=self._ctx)
             buf = np.empty((H, W, 3), np.uint8)
             mujoco.mjr_readPixels(buf, None, whole, self._ctx)
             buf = np.flipud(buf)
@@ -259,10 +275,11 @@ class Renderer:
         if "mask" in self.modalities or "depth" in self.modalities:
             # One segmentation pass gives both: its colours are geom ids, and its depth buffer is
             # the one mujoco.Renderer reads depth from (ids, not shading, so more precise far away).
-            draw(segment=True)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._seg_ctx)
+            draw(segment=True, ctx=self._seg_ctx)
             seg = np.empty((H, W, 3), np.uint8) if "mask" in self.modalities else None
             zbuf = np.empty((H, W), np.float32) if "depth" in self.modalities else None
-            mujoco.mjr_readPixels(seg, zbuf, whole, self._ctx)
+            mujoco.mjr_readPixels(seg, zbuf, whole, self._seg_ctx)
             if seg is not None:
                 seg = np.flipud(seg)
                 for k in range(n):
