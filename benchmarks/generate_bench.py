@@ -11,6 +11,11 @@ image and kinematics corruptions and the zarr writes are all inside its time.
 A per-frame breakdown says where the rest goes: ``simulate`` is the trial run with no images
 (physics, IK, labels, recording), ``render`` the bare replay, and ``rest`` whatever generation
 spends beyond those two (corruptions, compression and writing, worker start-up, scene builds).
+
+Two workers are compared with one twice: as run (one worker may use every core: llvmpipe's
+rasteriser threads, and its corruptions and writes on a thread beside the trial), and with one
+core per worker (the same command pinned to one core, then two to two), which measures how the
+worker pool scales apart from how much of the machine one worker can use.
 """
 
 from __future__ import annotations
@@ -91,18 +96,21 @@ def _bare_replay(spec: DatasetSpec, plan: EpisodePlan, states: list[np.ndarray])
         r.close()
 
 
-def _generate(spec: DatasetSpec, out: Path, workers: int) -> tuple[float, int, float, float]:
+def _generate(spec: DatasetSpec, out: Path, workers: int, cpus: set[int] | None = None) -> tuple[float, int, float, float]:
     """Wall seconds of ``stise generate --workers N`` as a user runs it (a fresh process: interpreter
     start-up and imports included), the frames it wrote, the CPU cores it kept busy on average
     (user + system CPU time of the command and its workers over its wall time), and the peak
-    resident memory of the command's own process (where a single worker generates), MB."""
+    resident memory of the command's own process (where a single worker generates), MB. With
+    `cpus`, the command (and so its workers) may run on those cores only."""
     cfg = out.with_suffix(".json")
     cfg.write_text(json.dumps(spec.to_dict()))
     cmd = [sys.executable, "-c", _CLI_REPORTING_RSS, "generate", "--config", str(cfg), "--out", str(out),
            "--workers", str(workers), "--no-progress"]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    proc = subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          preexec_fn=pin)
     dt = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
@@ -143,10 +151,18 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
     }
     if two_workers:
         t2, _, cores2, _ = _generate(spec, tmp / f"w2-{size}", 2)
+        cpus = sorted(os.sched_getaffinity(0))
         out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
                    fps_generation_2_workers=round(frames / t2, 2), cpu_cores_busy_2_workers=round(cores2, 2),
-                   cpu_cores_available=len(os.sched_getaffinity(0)),
+                   cpu_cores_available=len(cpus),
                    speedup_2_workers=round(t1 / t2, 3), target_speedup=1.7)
+        if len(cpus) >= 2:  # scaling at a fixed core per worker: 1 worker on 1 core against 2 on 2
+            t1c, _, cores1c, _ = _generate(spec, tmp / f"w1c-{size}", 1, cpus={cpus[0]})
+            t2c, _, cores2c, _ = _generate(spec, tmp / f"w2c-{size}", 2, cpus=set(cpus[:2]))
+            out.update(fps_generation_1_worker_on_1_core=round(frames / t1c, 2),
+                       fps_generation_2_workers_on_2_cores=round(frames / t2c, 2),
+                       cpu_cores_busy_one_core_each=[round(cores1c, 2), round(cores2c, 2)],
+                       speedup_2_workers_one_core_each=round(t1c / t2c, 3))
     return out
 
 
@@ -160,6 +176,9 @@ def run() -> dict:
                         "episode's own scene; generation = the stise generate command timed from outside "
                         "(start-up, planning, corruptions and writing included); ms_per_frame.rest = "
                         "generation - simulate - render; the 2-worker speedup cannot exceed "
-                        "cpu_cores_available / cpu_cores_busy_1_worker"}
+                        "cpu_cores_available / cpu_cores_busy_1_worker (a worker with cores to spare "
+                        "uses them: rasteriser threads, and corruptions and writes beside the trial); "
+                        "_one_core_each: the same commands pinned to 1 core, then to 2, so that every "
+                        "worker has one core in both"}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
