@@ -175,9 +175,9 @@ def run() -> dict:
                 "note": "bare renderer = plain mujoco.Renderer replaying the generated frames' states on each "
                         "episode's own scene; generation = the stise generate command timed from outside "
                         "(start-up, planning, corruptions and writing included); ms_per_frame.rest = "
-                        "generation - simulate - render; the 2-worker speedup cannot exceed "
-                        "cpu_cores_available / cpu_cores_busy_1_worker (a worker with cores to spare "
-                        "uses them: rasteriser threads, and corruptions and writes beside the trial); "
+                        "generation - simulate - render; a worker with cores to spare uses them (rasteriser "
+                        "threads, and corruptions and writes beside the trial), so the 2-worker speedup "
+                        "as run is near cpu_cores_available / cpu_cores_busy_1_worker; "
                         "_one_core_each: the same commands pinned to 1 core, then to 2, so that every "
                         "worker has one core in both"}
     finally:
