@@ -89,7 +89,9 @@ class Renderer:
     frame's cost is fixed per pass (the read-back waits for the rasteriser), so a batch of 16 takes
     about a third off a 64 px frame and little at 256 px (see ``benchmarks/``). A tile differs from
     a lone render only at a few anti-aliased edge pixels. A snapshot keeps the whole visual state
-    (geoms, camera, lights), so the scene may move on before the batch renders.
+    (geoms, camera, lights), so the scene may move on before the batch renders. RGB is drawn with
+    the model's multisampling (``offsamples``); mask and depth come from one segmentation pass into
+    a framebuffer without it, bit-identical to ``mujoco.Renderer``'s segmentation and depth.
 
     Parameters
     ----------
