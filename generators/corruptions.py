@@ -144,7 +144,7 @@ def normal_table() -> np.ndarray:
     """Standard-normal quantiles at the 65536 probabilities ``(k + 0.5) / 65536``, float32.
 
     ``normal_table()[u]`` for a uniform 16-bit integer ``u`` is a standard-normal draw by inverse
-    transform, quantised to 2**-16 in probability: its tails end at +-4.33 and its variance is
+    transform, quantised to 2**-16 in probability: its tails end at +-4.32 and its variance is
     within 1e-3 of 1.
 
     >>> z = normal_table()

@@ -35,7 +35,8 @@ FORMAT_VERSION = 1
 #: Bumped whenever the same spec would give different arrays, so that resuming never mixes episodes
 #: of two generator versions in one dataset. 0.2.0: the thread has 8 links, not 16. 0.3.0: frames
 #: are rendered in batches of tiles, which moves a few anti-aliased edge pixels. 0.4.0: sensor noise
-#: draws its normal deviates by inverse transform from 16-bit integers, defocus blurs in 8 bits.
+#: draws its normal deviates by inverse transform from 16-bit integers, defocus blurs in 8 bits,
+#: glare centres are drawn on 8-bit luminance, and trajectories slerp through MuJoCo (1e-15 moves).
 GENERATOR_VERSION = "0.4.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.

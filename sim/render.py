@@ -60,6 +60,7 @@ def geom_classes(scene: SurgicalScene) -> np.ndarray:
 
 _GL = threading.local()  # .contexts {(width, height): GLContext} of this thread, .pid their process
 _FORKED: list[dict] = []
+_OFFSAMPLES_LOCK = threading.Lock()  # held while a model's offsamples is read for, or set for, a context
 
 
 def _gl_context(width: int, height: int) -> mujoco.GLContext:
@@ -138,14 +139,16 @@ class Renderer:
         # one, which spares it the 4x-sample fill and the resolve before the read-back.
         self._ctx = self._seg_ctx = None
         if "rgb" in self.modalities:
-            self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+            with _OFFSAMPLES_LOCK:
+                self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
         if "mask" in self.modalities or "depth" in self.modalities:
-            samples = m.vis.quality.offsamples
-            m.vis.quality.offsamples = 0
-            try:
-                self._seg_ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
-            finally:
-                m.vis.quality.offsamples = samples
+            with _OFFSAMPLES_LOCK:  # the model may be shared with renderers being made on other threads
+                samples = m.vis.quality.offsamples
+                m.vis.quality.offsamples = 0
+                try:
+                    self._seg_ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+                finally:
+                    m.vis.quality.offsamples = samples
             self._seg_ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._option = mujoco.MjvOption()
         self._camera = mujoco.MjvCamera()
