@@ -104,13 +104,13 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, cpus: set[int] | None 
     `cpus`, the command (and so its workers) may run on those cores only."""
     cfg = out.with_suffix(".json")
     cfg.write_text(json.dumps(spec.to_dict()))
-    cmd = [sys.executable, "-c", _CLI_REPORTING_RSS, "generate", "--config", str(cfg), "--out", str(out),
+    # Pinned in the child's own first line: a preexec_fn would fork this threaded process.
+    pin = f"import os; os.sched_setaffinity(0, {sorted(cpus)}); " if cpus else ""
+    cmd = [sys.executable, "-c", pin + _CLI_REPORTING_RSS, "generate", "--config", str(cfg), "--out", str(out),
            "--workers", str(workers), "--no-progress"]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
-    proc = subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                          preexec_fn=pin)
+    proc = subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     dt = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
@@ -151,15 +151,17 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
     }
     if two_workers:
         t2, _, cores2, _ = _generate(spec, tmp / f"w2-{size}", 2)
-        cpus = sorted(os.sched_getaffinity(0))
+        pinnable = hasattr(os, "sched_getaffinity")  # Linux; elsewhere the pinned runs are skipped
+        cpus = sorted(os.sched_getaffinity(0)) if pinnable else []
         out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
                    fps_generation_2_workers=round(frames / t2, 2), cpu_cores_busy_2_workers=round(cores2, 2),
-                   cpu_cores_available=len(cpus),
+                   cpu_cores_available=len(cpus) if pinnable else os.cpu_count(),
                    speedup_2_workers=round(t1 / t2, 3), target_speedup=1.7)
         if len(cpus) >= 2:  # scaling at a fixed core per worker: 1 worker on 1 core against 2 on 2
             t1c, _, cores1c, _ = _generate(spec, tmp / f"w1c-{size}", 1, cpus={cpus[0]})
             t2c, _, cores2c, _ = _generate(spec, tmp / f"w2c-{size}", 2, cpus=set(cpus[:2]))
-            out.update(fps_generation_1_worker_on_1_core=round(frames / t1c, 2),
+            out.update(cpus_pinned=cpus[:2],  # logical CPUs: on an SMT machine they may share a core
+                       fps_generation_1_worker_on_1_core=round(frames / t1c, 2),
                        fps_generation_2_workers_on_2_cores=round(frames / t2c, 2),
                        cpu_cores_busy_one_core_each=[round(cores1c, 2), round(cores2c, 2)],
                        speedup_2_workers_one_core_each=round(t1c / t2c, 3))
