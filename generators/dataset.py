@@ -468,6 +468,18 @@ def _jsonable(x):
 
 # -- the writer ------------------------------------------------------------------------------------
 
+def read_json(path: str | Path, error: type[Exception], what: str):
+    """The JSON in a file the user named, or `error` (each layer passes its own) with a one-line
+    message: ``<what> <path> not found`` or ``<what> <path> is not valid JSON (line L: ...)``."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} {path} not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise error(f"{what} {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+
+
 def read_header(root: Path, error: type[Exception] = SpecError) -> dict:
     """The ``dataset.json`` of the dataset at `root`, checked: the folder exists, the header parses,
     and its format version is :data:`FORMAT_VERSION`. Otherwise raises `error` (each layer passes its
@@ -691,14 +703,7 @@ def load_spec(path_or_preset: str | Path | None = None, preset: str | None = Non
             raise SpecError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
         d = json.loads(json.dumps(PRESETS[preset]))
     if path_or_preset is not None:
-        p = Path(path_or_preset)
-        if not p.exists():
-            raise SpecError(f"spec file {p} not found")
-        try:
-            file_d = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise SpecError(f"{p} is not valid JSON (line {e.lineno}: {e.msg})") from None
-        d = _merge(d, file_d)
+        d = _merge(d, read_json(path_or_preset, SpecError, "spec file"))
     if overrides:
         d = _merge(d, overrides)
     return DatasetSpec.from_dict(d)

@@ -13,15 +13,11 @@ class CliError(Exception):
 def load_config(path: str | None) -> dict:
     if path is None:
         return {}
-    p = Path(path)
-    if not p.exists():
-        raise CliError(f"config file {p} not found")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise CliError(f"{p} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    from generators.dataset import read_json
+
+    d = read_json(path, CliError, "config file")
     if not isinstance(d, dict):
-        raise CliError(f"{p} must hold a JSON object")
+        raise CliError(f"{path} must hold a JSON object")
     return d
 
 

@@ -437,12 +437,9 @@ def _check_unet_shapes(info: dict, model) -> None:
 
 
 def _read_clusters(path: Path, train_trials) -> dict[str, int]:
-    if not path.is_file():
-        raise CliError(f"--clusters {path} not found")
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CliError(f"--clusters {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    from generators.dataset import read_json
+
+    d = read_json(path, CliError, "--clusters")
     if isinstance(d, dict) and isinstance(d.get("labels"), dict):
         d = d["labels"]
     ok = isinstance(d, dict) and d and all(isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)
