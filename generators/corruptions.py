@@ -46,6 +46,8 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)  # Rec. 709
 _GLARE_SPOTS = (2, 5)           # spots per frame, inclusive range
 _GLARE_RADIUS = (0.015, 0.05)   # spot radius as a fraction of the shorter edge
 _GLARE_EXTENT = 4.3             # radii: a spot is evaluated out to where exp(-d^2 / 2r^2) < 1e-4
+#: Glare centre weight of each 8-bit luminance: (L / 255)**4, plus a floor so dark frames still get spots.
+_GLARE_WEIGHT = (np.arange(256) / 255.0) ** 4 + 1e-6
 
 
 # -- image corruptions -----------------------------------------------------------------------------
@@ -238,10 +240,6 @@ def glare(rgb: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndar
     out = rgb.copy()
     out[ys, xs] = _to_uint8(x)
     return out
-
-
-#: Glare centre weight of each 8-bit luminance: (L / 255)**4, plus a floor so dark frames still get spots.
-_GLARE_WEIGHT = (np.arange(256) / 255.0) ** 4 + 1e-6
 
 
 def jpeg(rgb: np.ndarray, quality: int, rng: np.random.Generator) -> np.ndarray:

@@ -51,13 +51,17 @@ class IKResult:
     iterations: int
 
 
-def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (3,) of ``R_target @ R.T`` (world frame): the rotation still to go."""
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R_target @ R.T).ravel())
-    v = np.empty(3)
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,), axis times angle in radians (at most pi), of the rotation matrix `R`."""
+    q, v = np.empty(4), np.empty(3)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
     mujoco.mju_quat2Vel(v, q, 1.0)
     return v
+
+
+def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (3,) of ``R_target @ R.T`` (world frame): the rotation still to go."""
+    return rotation_vector(R_target @ R.T)
 
 
 class IKSolver:
@@ -128,17 +132,15 @@ class IKSolver:
         m, d, site, adr = self.scene.model, self._data, self.arm.site, self.arm.qpos_adr
         d.qpos[:] = self.scene.data.qpos  # the other joints stay as in the live data throughout
         eye = np.eye(3 if rot is None else 6)
-        quat, vel = np.empty(4), np.empty(3)
 
-        def residual(qq):  # as forward(qq) then rotation_error(rot, R), without the copies
+        def residual(qq):  # as forward(qq), without copying the live state each time
             d.qpos[adr] = qq
             mujoco.mj_kinematics(m, d)
             e = pos - d.site_xpos[site]
             if rot is None:
                 return e, 0.0
-            mujoco.mju_mat2Quat(quat, (rot @ d.site_xmat[site].reshape(3, 3).T).ravel())
-            mujoco.mju_quat2Vel(vel, quat, 1.0)
-            return np.concatenate([e, w * vel]), math.sqrt(vel @ vel)
+            er = rotation_error(rot, d.site_xmat[site].reshape(3, 3))
+            return np.concatenate([e, w * er]), math.sqrt(er @ er)
 
         e, rerr = residual(q)
         for it in range(1, self.max_iters + 1):

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from sim.ik import IKSolver, UnreachableError
+from sim.ik import IKSolver, UnreachableError, rotation_vector
 from sim.scene import ARMS, ECM, SurgicalScene
 
 
@@ -49,9 +49,7 @@ def slerp(R0: np.ndarray, R1: np.ndarray) -> Callable[[float], np.ndarray]:
     (True, True)
     """
     R0, R1 = np.array(R0, float), np.array(R1, float)
-    q, w = np.empty(4), np.empty(3)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R0.T @ R1).ravel())
-    mujoco.mju_quat2Vel(w, q, 1.0)  # rotation vector of R0^T R1 (the shorter way round)
+    w = rotation_vector(R0.T @ R1)  # the shorter way round
     return lambda s: R0.copy() if s <= 0.0 else R1.copy() if s >= 1.0 else R0 @ rotation_matrix(s * w)
 
 
