@@ -12,9 +12,9 @@ A per-frame breakdown says where the rest goes: ``simulate`` is the trial run wi
 (physics, IK, labels, recording), ``render`` the bare replay, and ``rest`` whatever generation
 spends beyond those two (corruptions, compression and writing, worker start-up, scene builds).
 
-Two workers are compared with one twice: as run (one worker may use every core: llvmpipe's
-rasteriser threads, and its corruptions and writes on a thread beside the trial), and with one
-core per worker (the same command pinned to one core, then two to two), which measures how the
+Two workers are compared with one twice: as run (one worker may use every core: its frames
+render, with llvmpipe's rasteriser threads, in a render server process beside the trial), and
+with one core per worker (the same command pinned to one core, then two to two), which measures how the
 worker pool scales apart from how much of the machine one worker can use.
 """
 
@@ -177,8 +177,8 @@ def run() -> dict:
                 "note": "bare renderer = plain mujoco.Renderer replaying the generated frames' states on each "
                         "episode's own scene; generation = the stise generate command timed from outside "
                         "(start-up, planning, corruptions and writing included); ms_per_frame.rest = "
-                        "generation - simulate - render; a worker with cores to spare uses them (rasteriser "
-                        "threads, and corruptions and writes beside the trial), so the 2-worker speedup "
+                        "generation - simulate - render; a worker with cores to spare uses them (its frames "
+                        "render and are corrupted in a render server beside the trial), so the 2-worker speedup "
                         "as run is near cpu_cores_available / cpu_cores_busy_1_worker; "
                         "_one_core_each: the same commands pinned to 1 core, then to 2, so that every "
                         "worker has one core in both"}

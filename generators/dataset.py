@@ -20,12 +20,12 @@ an uninterrupted run (same spec + seed -> identical arrays).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
 import uuid
 from collections.abc import Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -325,65 +325,42 @@ def episode_setup(spec: DatasetSpec, plan: EpisodePlan):
     return task, nz.apply_structural(scene_config_for(task, spec.scene_config()), plan.nuisance)
 
 
+def finish_frame(values: dict, seed: int, frame: dict[str, np.ndarray], index: int) -> dict[str, np.ndarray]:
+    """Frame `index` of an episode as the dataset stores it: its RGB after the episode's image
+    nuisances (`values`, `seed`), its depth as float16; the mask as rendered."""
+    from generators import nuisance as nz
+
+    out = dict(frame)
+    if "rgb" in out:
+        out["rgb"] = nz.corrupt_image(out["rgb"], values, seed, index)
+    if "depth" in out:
+        out["depth"] = out["depth"].astype(np.float16)
+    return out
+
+
 class _FrameWriter:
-    """Frame sink of :func:`generate_episode`: applies the image nuisances to each frame's RGB,
-    stores depth as float16, and appends whole chunks of frames to the episode's zarr arrays as
-    the frames arrive, so an episode's images are never all in memory at once.
+    """Frame sink of :func:`generate_episode`: finishes each frame (:func:`finish_frame`, unless the
+    renderer did) and appends whole chunks of frames to the episode's zarr arrays as the frames
+    arrive, so an episode's images are never all in memory at once."""
 
-    With `background`, a batch is corrupted and written on a writer thread while the trial goes on
-    (at most one batch in flight; its errors surface at the next batch or at :meth:`close`).
-    """
-
-    def __init__(self, group, chunk: int, values: dict, seed: int, background: bool = False):
-        self.group, self.chunk, self.values, self.seed = group, chunk, values, seed
+    def __init__(self, group, chunk: int, finish=None):
+        self.group, self.chunk, self.finish = group, chunk, finish
         self.n = 0
         self.buffers: dict[str, list[np.ndarray]] = {}
         self.arrays: dict = {}
-        self.cameras: dict[str, list[np.ndarray]] = {"camera_K": [], "camera_T_world": []}
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="stise-writer") if background else None
-        self._job = None
 
     def __call__(self, frames: list[dict[str, np.ndarray]]) -> None:
         for f in frames:
-            for key in self.cameras:
-                self.cameras[key].append(f.pop(key))
-        if self._pool is None:
-            return self._add(frames)
-        self._wait()
-        self._job = self._pool.submit(self._add, frames)
-
-    def _add(self, frames: list[dict[str, np.ndarray]]) -> None:
-        from generators import nuisance as nz
-
-        for f in frames:
-            if "rgb" in f:
-                f["rgb"] = nz.corrupt_image(f["rgb"], self.values, self.seed, self.n)
-            if "depth" in f:
-                f["depth"] = f["depth"].astype(np.float16)
+            if self.finish is not None:
+                f = self.finish(f, self.n)
             for key, img in f.items():
                 self.buffers.setdefault(key, []).append(img)
             self.n += 1
         self._write(final=False)
 
-    def _wait(self) -> None:
-        job, self._job = self._job, None
-        if job is not None:
-            job.result()
-
-    def close(self) -> dict[str, np.ndarray]:
-        """Write the last partial chunks; return the camera arrays (empty without images)."""
-        try:
-            self._wait()
-            self._write(final=True)
-        finally:
-            self.abort()
-        return {k: np.stack(v) for k, v in self.cameras.items()} if self.n else {}
-
-    def abort(self) -> None:
-        """Stop the writer thread (after the batch it is on); nothing more is written."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+    def close(self) -> None:
+        """Write the last partial chunks."""
+        self._write(final=True)
 
     def _write(self, final: bool) -> None:
         for key, buf in self.buffers.items():
@@ -408,6 +385,8 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
 
     from generators import nuisance as nz
     from generators.suture import run_trial
+    from sim.remote import RemoteRenderer
+    from sim.render import Renderer
 
     spec = DatasetSpec.from_dict(spec_dict)
     plan = EpisodePlan(**plan_dict)
@@ -419,19 +398,21 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
     tmp = final.parent / f".tmp-{plan.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
-    writer = None
     try:
         group = zarr.open_group(str(tmp / "data.zarr"), mode="w")
-        # With a core to spare, the image corruptions and zarr writes run beside the trial.
-        writer = _FrameWriter(group, spec.chunk_frames, values, plan.seed, background=thread_budget() >= 2)
+        finish = functools.partial(finish_frame, values, plan.seed)
+        # With a core to spare, the frames render (and are finished) in a process beside the trial.
+        remote = images and thread_budget() >= 2
+        writer = _FrameWriter(group, spec.chunk_frames, finish=None if remote else finish)
         res = run_trial(task, plan.seed, scene_config=cfg,
                         image_size=(spec.image.width, spec.image.height) if images else None,
                         modalities=spec.image.modalities,
                         after_build=lambda scene: nz.apply_parametric(scene, values),
                         before_frame=lambda scene, i: nz.on_frame(scene, values, plan.seed, i),
-                        frame_sink=writer if images else None)
+                        frame_sink=writer,
+                        make_renderer=functools.partial(RemoteRenderer, postprocess=finish) if remote else Renderer)
+        writer.close()
         arrays = res.arrays
-        arrays.update(writer.close())  # camera_K, camera_T_world; the images are written already
         arrays["kinematics"] = nz.corrupt_kinematics(arrays["kinematics"], res.meta["kinematics_columns"], values,
                                                      plan.seed).astype(np.float32)
         for key, arr in arrays.items():
@@ -447,8 +428,6 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
         (tmp / "meta.json").write_text(json.dumps(_jsonable(meta), indent=1))
         os.replace(tmp, final)
     except BaseException:
-        if writer is not None:
-            writer.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return index_line(meta)
@@ -635,8 +614,8 @@ def limit_threads(threads: int) -> None:
 
     llvmpipe's rasteriser and OpenCV's filters each start one thread per core by default, so N
     workers on N cores would run N x N threads. ``LP_NUM_THREADS`` and ``OPENCV_FOR_THREADS_NUM``
-    set by the user win. With a budget of 2 or more, an episode's image corruptions and writes
-    also run on a thread of their own, beside its simulation and rendering.
+    set by the user win. With a budget of 2 or more, an episode's frames render in a process of
+    their own (:mod:`sim.remote`), beside its simulation.
     """
     global _THREADS
     _THREADS = max(1, int(threads))

@@ -290,7 +290,7 @@ class SutureScript:
         Trial seed; streams ``"task"`` (plan, durations, jitter) and ``"ik"`` derive from it.
     renderer : Renderer, optional
         Renders every recorded frame when given (snapshotted as it is recorded, rendered in the
-        renderer's batches; :meth:`frames` returns them).
+        renderer's batches; :meth:`frames` returns them, :meth:`cameras` their camera poses).
     on_frame : callable, optional
         Called after each recorded frame with the frame index (for progress).
     on_tick : callable, optional
@@ -325,7 +325,6 @@ class SutureScript:
         self._frames: list[dict[str, np.ndarray]] = []
         self._sink = frame_sink if frame_sink is not None else self._frames.extend
         self._cameras: list[tuple[np.ndarray, np.ndarray]] = []
-        self._delivered = 0
         self.segments: list[Segment] = []
         self._ticks = 0
         self._state = STATE_CODES[0]
@@ -340,19 +339,24 @@ class SutureScript:
 
     # -- recording -------------------------------------------------------------------------------
     def frames(self) -> list[dict[str, np.ndarray]]:
-        """The rendered frames so far (``rgb``/``mask``/``depth`` as the renderer gives them, plus
-        ``camera_K`` and ``camera_T_world``); renders any the renderer still holds. With a
-        `frame_sink` they went there, and this returns an empty list."""
+        """The rendered frames so far (``rgb``/``mask``/``depth`` as the renderer gives them);
+        renders any the renderer still holds. With a `frame_sink` they went there, and this returns
+        an empty list."""
         self._deliver(flush=True)
         return self._frames
+
+    def cameras(self) -> dict[str, np.ndarray]:
+        """Every recorded frame's ``camera_K`` (T, 3, 3) and ``camera_T_world`` (T, 4, 4), as the
+        renderer computed them when the frame was recorded; empty without a renderer."""
+        if not self._cameras:
+            return {}
+        K, T = zip(*self._cameras)
+        return {"camera_K": np.stack(K), "camera_T_world": np.stack(T)}
 
     def _deliver(self, flush: bool) -> None:
         if self.renderer is None:
             return
         frames = self.renderer.collect(flush=flush)
-        for f in frames:
-            f["camera_K"], f["camera_T_world"] = self._cameras[self._delivered]
-            self._delivered += 1
         if frames:
             self._sink(frames)
 
@@ -670,7 +674,8 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
               on_tick: Callable[[SutureScript], None] | None = None,
               after_build: Callable[[SurgicalScene], None] | None = None,
               before_frame: Callable[[SurgicalScene, int], None] | None = None,
-              frame_sink: Callable[[list[dict[str, np.ndarray]]], None] | None = None) -> TrialResult:
+              frame_sink: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
+              make_renderer: Callable[..., Renderer] = Renderer) -> TrialResult:
     """Generate one trial: run the script, record kinematics, events and labels (and images).
 
     Parameters
@@ -685,8 +690,12 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     after_build : callable, optional
         ``after_build(scene)`` runs once the scene is compiled and reset (per-episode appearance).
     before_frame, frame_sink : callable, optional
-        See :class:`SutureScript`. With a `frame_sink` the image arrays and cameras go there, not
-        into the result.
+        See :class:`SutureScript`. With a `frame_sink` the image arrays go there, not into the
+        result (the cameras stay in it).
+    make_renderer : callable, optional
+        ``make_renderer(scene, width, height, modalities=...)`` makes the renderer, once the scene is
+        built and `after_build` has run (dataset generation passes one that renders in another
+        process, :class:`generators.writer.RemoteRenderer`).
 
     Returns
     -------
@@ -706,7 +715,7 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     scene = SurgicalScene(cfg)
     if after_build is not None:
         after_build(scene)
-    renderer = Renderer(scene, *image_size, modalities=modalities) if image_size else None
+    renderer = make_renderer(scene, *image_size, modalities=modalities) if image_size else None
     try:
         script = SutureScript(scene, task, seed, renderer=renderer, on_frame=on_frame, on_tick=on_tick,
                               before_frame=before_frame, frame_sink=frame_sink)
@@ -718,6 +727,7 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     arrays = script.recorder.arrays()
     arrays["state"] = np.asarray(script.labels, np.int16)
     arrays["needle_pose"] = np.asarray(script.needle_poses, np.float64)
+    arrays.update(script.cameras())
     if frames:
         for key in frames[0]:
             arrays[key] = np.stack([f[key] for f in frames])

@@ -58,6 +58,24 @@ def geom_classes(scene: SurgicalScene) -> np.ndarray:
     return out
 
 
+def camera_K(scene: SurgicalScene, width: int, height: int) -> np.ndarray:
+    """Pinhole intrinsics (3, 3) of the scene's endoscope camera for `width` x `height` images, pixels."""
+    fovy = np.deg2rad(scene.model.cam_fovy[scene.camera_id])
+    f = 0.5 * height / np.tan(0.5 * fovy)
+    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def camera_T_world(scene: SurgicalScene) -> np.ndarray:
+    """World -> camera transform (4, 4) of the scene's endoscope camera, OpenCV axes, at the data's
+    current state."""
+    d, cid = scene.data, scene.camera_id
+    R_wc = d.cam_xmat[cid].reshape(3, 3) @ _MJ_TO_CV   # camera axes in world (columns)
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ d.cam_xpos[cid]
+    return T
+
+
 _GL = threading.local()  # .contexts {(width, height): GLContext} of this thread, .pid their process
 _FORKED: list[dict] = []
 _OFFSAMPLES_LOCK = threading.Lock()  # held while a model's offsamples is read for, or set for, a context
@@ -97,6 +115,8 @@ class Renderer:
     Parameters
     ----------
     scene : SurgicalScene
+        Or anything with its ``model``, ``data``, ``camera_id`` and ``config.max_render_size`` (a
+        replica of a scene's visual state, as :mod:`generators.writer` renders in another process).
     width, height : int
         Image size in pixels (at most ``scene.config.max_render_size``).
     modalities : tuple of str
@@ -118,15 +138,7 @@ class Renderer:
 
     def __init__(self, scene: SurgicalScene, width: int, height: int,
                  modalities: tuple[str, ...] = MODALITIES, batch: int = 16):
-        limit = scene.config.max_render_size
-        if not (0 < width <= limit and 0 < height <= limit):
-            raise ValueError(f"image size {width}x{height} outside 1..{limit}: "
-                             f"raise SceneConfig.max_render_size or render smaller")
-        unknown = set(modalities) - set(MODALITIES)
-        if unknown:
-            raise ValueError(f"unknown modalities {sorted(unknown)}; choose from {MODALITIES}")
-        if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
+        self.check_args(scene, width, height, modalities, batch)
         m = scene.model
         self.scene, self.width, self.height = scene, int(width), int(height)
         self.modalities = tuple(mod for mod in MODALITIES if mod in modalities)
@@ -164,6 +176,19 @@ class Renderer:
         d = -(np.float32(2) * far * near) / (far - near)
         self._depth_cd = (np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d)
 
+    @staticmethod
+    def check_args(scene: SurgicalScene, width: int, height: int, modalities: tuple[str, ...], batch: int) -> None:
+        """Raise ValueError, naming the fix, unless a Renderer of these arguments can be made."""
+        limit = scene.config.max_render_size
+        if not (0 < width <= limit and 0 < height <= limit):
+            raise ValueError(f"image size {width}x{height} outside 1..{limit}: "
+                             f"raise SceneConfig.max_render_size or render smaller")
+        unknown = set(modalities) - set(MODALITIES)
+        if unknown:
+            raise ValueError(f"unknown modalities {sorted(unknown)}; choose from {MODALITIES}")
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+
     _ctx: mujoco.MjrContext | None = None  # so that close() is safe if __init__ failed early
     _seg_ctx: mujoco.MjrContext | None = None
     _closed = False
@@ -193,18 +218,11 @@ class Renderer:
     # -- camera ----------------------------------------------------------------------------------
     def camera_K(self) -> np.ndarray:
         """Pinhole intrinsics (3, 3), pixels; fx = fy (MuJoCo renders square pixels)."""
-        fovy = np.deg2rad(self.scene.model.cam_fovy[self.scene.camera_id])
-        f = 0.5 * self.height / np.tan(0.5 * fovy)
-        return np.array([[f, 0.0, (self.width - 1) / 2], [0.0, f, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
+        return camera_K(self.scene, self.width, self.height)
 
     def camera_T_world(self) -> np.ndarray:
         """World -> camera transform (4, 4), OpenCV axes, at the data's current state."""
-        d, cid = self.scene.data, self.scene.camera_id
-        R_wc = d.cam_xmat[cid].reshape(3, 3) @ _MJ_TO_CV   # camera axes in world (columns)
-        T = np.eye(4)
-        T[:3, :3] = R_wc.T
-        T[:3, 3] = -R_wc.T @ d.cam_xpos[cid]
-        return T
+        return camera_T_world(self.scene)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project world points (N, 3) to pixels (N, 2); also returns camera-frame depth z (N,)."""

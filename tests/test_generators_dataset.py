@@ -207,13 +207,16 @@ def test_splits_by_surgeon_hold_out_whole_surgeons():
         assert p.split == {"surgeon_d": "val", "surgeon_e": "test"}.get(p.surgeon, "train")
 
 
-def test_background_writer_writes_what_the_inline_writer_writes_and_its_errors_surface(tmp_path, monkeypatch):
-    """With a thread budget of 2 the image corruptions and writes run on a writer thread: the same
-    arrays as inline; an error there fails the episode, which leaves no files behind."""
+def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_writes(tmp_path, monkeypatch):
+    """With a thread budget of 2 an episode's frames render (and are corrupted) in a render server
+    process while the trial simulates: the same arrays as inline; the server dying mid-episode fails
+    the episode, which leaves no files behind, and the next episode gets a new server."""
     from generators import dataset
     from generators import nuisance as nz
+    from sim.remote import render_server
 
-    spec = load_spec(preset="tiny", overrides={"nuisance": {"image.noise": {"severity": 3}}})
+    spec = load_spec(preset="tiny", overrides={"nuisance": {"image.noise": {"severity": 3},
+                                                            "camera.motion": {"severity": 4}}})
     plan = plan_episodes(spec)[0]
     for budget in (1, 2):
         monkeypatch.setattr(dataset, "_THREADS", budget)
@@ -223,17 +226,21 @@ def test_background_writer_writes_what_the_inline_writer_writes_and_its_errors_s
     for key in a.array_keys():
         assert a[key][:].tobytes() == b[key][:].tobytes(), key
 
-    corrupt = nz.corrupt_image
+    on_frame = nz.on_frame
 
-    def failing(rgb, values, seed, index):
+    def killing(scene, values, seed, index):
         if index == 20:
-            raise RuntimeError("disk on fire")
-        return corrupt(rgb, values, seed, index)
+            os.kill(render_server()._proc.pid, signal.SIGKILL)
+        return on_frame(scene, values, seed, index)
 
-    monkeypatch.setattr(nz, "corrupt_image", failing)
-    with pytest.raises(RuntimeError, match="disk on fire"):
+    monkeypatch.setattr(nz, "on_frame", killing)
+    with pytest.raises(RuntimeError, match="render server process exited"):
         dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"))
     assert list((tmp_path / "failed" / "episodes").iterdir()) == []
+    monkeypatch.setattr(nz, "on_frame", on_frame)
+    dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "again"))
+    c = zarr.open_group(str(tmp_path / "again" / "episodes" / plan.id / "data.zarr"), mode="r")
+    assert c["rgb"][:].tobytes() == a["rgb"][:].tobytes()
 
 
 def test_worker_thread_caps_leave_user_settings_alone():

@@ -164,7 +164,8 @@ def test_bad_task_specs_are_clear_errors():
 
 def test_frame_sink_gets_the_frames_batch_by_batch_while_the_trial_runs():
     """With a frame sink, images leave the trial as each render batch completes (so a long trial
-    never holds them all) and equal the frames run_trial returns without one."""
+    never holds them all) and equal the frames run_trial returns without one; the cameras and
+    the rest stay in the result."""
     task = TaskSpec(technique="left_to_right", surgeon="surgeon_b", n_throws=1, duration_scale=0.15)
     recorded, deliveries, streamed = [], [], []
 
@@ -175,10 +176,12 @@ def test_frame_sink_gets_the_frames_batch_by_batch_while_the_trial_runs():
     res = run_trial(task, seed=2, image_size=(32, 24), frame_sink=sink, on_frame=recorded.append)
     ref = run_trial(task, seed=2, image_size=(32, 24))
     n = len(ref.arrays["time"])
-    assert "rgb" not in res.arrays and "camera_K" not in res.arrays and len(streamed) == n
+    assert "rgb" not in res.arrays and len(streamed) == n and "camera_K" not in streamed[0]
     assert len(deliveries) >= 3, n  # the trial is long enough for several batches
     assert [k for k, _ in deliveries[:-1]] == [16] * (len(deliveries) - 1)  # full batches during the run
     assert all(seen < n for _, seen in deliveries[:-2])
-    for key in ("rgb", "mask", "depth", "camera_K", "camera_T_world"):
+    for key in ("rgb", "mask", "depth"):
         np.testing.assert_array_equal(np.stack([f[key] for f in streamed]), ref.arrays[key], err_msg=key)
+    for key in ("camera_K", "camera_T_world", "kinematics"):  # the cameras stay in the result
+        np.testing.assert_array_equal(res.arrays[key], ref.arrays[key], err_msg=key)
     np.testing.assert_array_equal(res.arrays["kinematics"], ref.arrays["kinematics"])
