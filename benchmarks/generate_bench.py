@@ -96,11 +96,13 @@ def _bare_replay(spec: DatasetSpec, plan: EpisodePlan, states: list[np.ndarray])
         r.close()
 
 
-def _generate(spec: DatasetSpec, out: Path, workers: int, cpus: set[int] | None = None) -> tuple[float, int, float, float]:
+def _generate(spec: DatasetSpec, out: Path, workers: int,
+              cpus: set[int] | None = None) -> tuple[float, int, float, float, float]:
     """Wall seconds of ``stise generate --workers N`` as a user runs it (a fresh process: interpreter
     start-up and imports included), the frames it wrote, the CPU cores it kept busy on average
     (user + system CPU time of the command and its workers over its wall time), and the peak
-    resident memory of the command's own process (where a single worker generates), MB. With
+    resident memory of the command's own process (where a single worker generates) and of its render
+    server (where it has one; else the largest worker's), MB. With
     `cpus`, the command (and so its workers) may run on those cores only."""
     cfg = out.with_suffix(".json")
     cfg.write_text(json.dumps(spec.to_dict()))
@@ -114,14 +116,16 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, cpus: set[int] | None 
     dt = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    rss_kb = int(proc.stderr.strip().splitlines()[-1].split()[-1])  # ru_maxrss is in kB on Linux
+    rss_kb, server_kb = map(int, proc.stderr.strip().splitlines()[-1].split()[-2:])  # ru_maxrss: kB on Linux
     frames = sum(json.loads(line)["n_frames"] for line in (out / "index.jsonl").read_text().splitlines())
-    return dt, frames, cpu / dt, rss_kb / 1024
+    return dt, frames, cpu / dt, rss_kb / 1024, server_kb / 1024
 
 
-# `stise generate`, then its own peak RSS on stderr's last line.
+# `stise generate`, then on stderr's last line its own peak RSS and its render server's (stopped first).
 _CLI_REPORTING_RSS = ("import resource, sys; from stisebench.cli import main; rc = main(sys.argv[1:]); "
-                      "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); "
+                      "import sim.remote; sim.remote.shutdown(); "
+                      "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
+                      "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
                       "sys.exit(rc)")
 
 
@@ -137,7 +141,7 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
         ts, states = _simulate(spec, plan)
         t_sim += ts
         t_bare += _bare_replay(spec, plan, states)
-    t1, frames, cores1, rss1 = _generate(spec, tmp / f"w1-{size}", 1)
+    t1, frames, cores1, rss1, rss_server = _generate(spec, tmp / f"w1-{size}", 1)
     ms = 1e3 / frames
     out = {
         "image": f"{size}x{size}", "episodes": len(plans), "frames": frames,
@@ -148,9 +152,10 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
                          "render": round(t_bare * ms, 2), "rest": round((t1 - t_sim - t_bare) * ms, 2)},
         "bytes_per_frame": int(_du(tmp / f"w1-{size}" / "episodes") / frames),
         "peak_rss_mb_1_worker": round(rss1, 1),
+        "peak_rss_mb_1_worker_render_server": round(rss_server, 1),
     }
     if two_workers:
-        t2, _, cores2, _ = _generate(spec, tmp / f"w2-{size}", 2)
+        t2, _, cores2, _, _ = _generate(spec, tmp / f"w2-{size}", 2)
         pinnable = hasattr(os, "sched_getaffinity")  # Linux; elsewhere the pinned runs are skipped
         cpus = sorted(os.sched_getaffinity(0)) if pinnable else []
         out.update(seconds_1_worker=round(t1, 2), seconds_2_workers=round(t2, 2),
@@ -158,8 +163,8 @@ def _at_size(size: int, tmp: Path, two_workers: bool) -> dict:
                    cpu_cores_available=len(cpus) if pinnable else os.cpu_count(),
                    speedup_2_workers=round(t1 / t2, 3), target_speedup=1.7)
         if len(cpus) >= 2:  # scaling at a fixed core per worker: 1 worker on 1 core against 2 on 2
-            t1c, _, cores1c, _ = _generate(spec, tmp / f"w1c-{size}", 1, cpus={cpus[0]})
-            t2c, _, cores2c, _ = _generate(spec, tmp / f"w2c-{size}", 2, cpus=set(cpus[:2]))
+            t1c, _, cores1c, _, _ = _generate(spec, tmp / f"w1c-{size}", 1, cpus={cpus[0]})
+            t2c, _, cores2c, _, _ = _generate(spec, tmp / f"w2c-{size}", 2, cpus=set(cpus[:2]))
             out.update(cpus_pinned=cpus[:2],  # logical CPUs: on an SMT machine they may share a core
                        fps_generation_1_worker_on_1_core=round(frames / t1c, 2),
                        fps_generation_2_workers_on_2_cores=round(frames / t2c, 2),

@@ -624,6 +624,7 @@ def limit_threads(threads: int) -> None:
         import cv2
 
         cv2.setNumThreads(threads)
+        os.environ["OPENCV_FOR_THREADS_NUM"] = str(threads)  # for the render server, a fresh interpreter
 
 
 def _ray_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:

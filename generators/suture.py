@@ -695,7 +695,7 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     make_renderer : callable, optional
         ``make_renderer(scene, width, height, modalities=...)`` makes the renderer, once the scene is
         built and `after_build` has run (dataset generation passes one that renders in another
-        process, :class:`generators.writer.RemoteRenderer`).
+        process, :class:`sim.remote.RemoteRenderer`).
 
     Returns
     -------

@@ -20,7 +20,8 @@ The server is a fresh interpreter (``python -c``), not a ``multiprocessing`` pro
 import the caller's main script again (and break scripts without an
 ``if __name__ == "__main__"`` guard). It ignores SIGINT (its parent decides what a Ctrl-C means)
 and exits when its parent's end of the socket closes, so a parent killed outright leaves no
-process behind. It writes nothing to disk.
+process behind (unless the parent had forked a child that still holds the socket). It writes
+nothing to disk.
 
 Examples
 --------
@@ -36,10 +37,11 @@ Examples
 from __future__ import annotations
 
 import os
-import signal
+import pickle
 import socket
 import subprocess
 import sys
+import threading
 import traceback
 from multiprocessing import util
 from collections.abc import Callable
@@ -59,7 +61,7 @@ FRAME_STATE = (("data", "qpos"), ("data", "mocap_pos"), ("data", "mocap_quat"),
 class RemoteRenderer:
     """A :class:`~sim.render.Renderer` whose rendering runs in a :class:`RenderServer`.
 
-    Same arguments and the same methods as :class:`~sim.render.Renderer` (:meth:`snapshot`,
+    Same arguments as :class:`~sim.render.Renderer`, the methods a trial uses (:meth:`snapshot`,
     :meth:`collect`, :meth:`render`, the cameras, :meth:`close`), and the same frames. A snapshot
     records the frame's :data:`FRAME_STATE`; ``collect(flush=False)`` returns the frames rendered
     so far without waiting, ``collect()`` waits for all of them.
@@ -71,7 +73,8 @@ class RemoteRenderer:
     postprocess : callable, optional
         ``postprocess(frame, index) -> frame``, applied in the server to each frame (its index
         counted from this renderer's first) before it is sent back: per-frame work that can then
-        overlap the caller's too. Must pickle (a module-level function, or a partial of one).
+        overlap the caller's too. Must pickle by reference to a module the server can import (a
+        module-level function or a partial of one; not one defined in a ``__main__`` script).
     server : RenderServer, optional
         Default: this process's (:func:`render_server`).
     """
@@ -91,6 +94,7 @@ class RemoteRenderer:
         self._done: list[dict[str, np.ndarray]] = []
         self._uncollected = 0  # snapshots whose frames collect() has not returned yet
         self._closed = False
+        self._failed: str | None = None
         self.server.start(self, (scene.model, scene.camera_id, scene.config.max_render_size,
                                  self.width, self.height, self.modalities, int(batch), postprocess))
 
@@ -117,22 +121,26 @@ class RemoteRenderer:
 
     def snapshot(self) -> None:
         """Keep the current frame state for the server (sent SEND snapshots at a time)."""
-        if self._closed:
-            raise RuntimeError("the renderer is closed")
+        self._check()
         self._states.append(np.concatenate([getattr(obj, name).ravel() for obj, name in self._fields]))
         self._uncollected += 1
-        if len(self._states) == self.SEND:
+        if len(self._states) >= self.SEND:
             self._send()
 
     def collect(self, flush: bool = True) -> list[dict[str, np.ndarray]]:
         """The frames rendered and not yet collected, in order; with `flush` (the default) every
         snapshot's, waiting for them (as :meth:`sim.render.Renderer.collect`)."""
-        if flush:
-            self._send()
-            self.server.request(("flush",))
-            self.server.wait()
-        else:
-            self.server.poll()
+        self._check()
+        try:
+            if flush:
+                self._send()
+                self.server.request(("flush",))
+                self.server.wait()
+            else:
+                self.server.poll()
+        except RuntimeError as e:  # the server failed this renderer's work: it stays failed
+            self._failed = str(e)
+            raise
         out, self._done = self._done, []
         self._uncollected -= len(out)
         return out
@@ -144,10 +152,22 @@ class RemoteRenderer:
             self._states.clear()
             self.server.stop(self)
 
+    def _check(self) -> None:
+        if self._closed:
+            raise RuntimeError("the renderer is closed")
+        if self._failed is not None:
+            raise RuntimeError(f"{self._failed} (this renderer failed: make a new one)")
+        if self.server.client is not self:
+            raise RuntimeError("the render server now renders for another RemoteRenderer: make a new one")
+
     def _send(self) -> None:
         if self._states:
-            self.server.request(("states", np.stack(self._states)))
-            self._states.clear()
+            states, self._states = np.stack(self._states), []
+            try:
+                self.server.request(("states", states))
+            except RuntimeError as e:
+                self._failed = str(e)
+                raise
 
     def _receive(self, frames: list[dict[str, np.ndarray]]) -> None:
         if not self._closed:
@@ -160,7 +180,10 @@ class RenderServer:
     Requests go down a socket and each gets one reply, ``(error, frames)``; at most
     :attr:`IN_FLIGHT` are unanswered, so a caller that outruns the rendering waits for it. An
     error in the server is raised in the caller at its next request or collect, and the server
-    drops that renderer's work.
+    drops that renderer's work. If the server dies, or an exception (a Ctrl-C) interrupts a
+    request or a reply half way, the server is killed and marked broken; :func:`render_server`
+    then starts a new one. One thread at a time may use a server (:func:`render_server` gives
+    each thread its own).
     """
 
     IN_FLIGHT = 6  # requests unanswered: up to 48 snapshots (3 render batches) ahead of the rendering
@@ -168,40 +191,47 @@ class RenderServer:
     def __init__(self):
         parent, child = socket.socketpair()
         fd = child.fileno()
-        code = (f"import sys; from multiprocessing.connection import Connection; c = Connection({fd}); "
+        code = (f"import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
+                f"from multiprocessing.connection import Connection; c = Connection({fd}); "
                 f"sys.path[:] = c.recv(); from sim.remote import _serve; _serve(c)")
         self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(fd,), stdin=subprocess.DEVNULL)
         child.close()
         self._conn = Connection(parent.detach())
-        self._conn.send(list(sys.path))
         self.pid = os.getpid()  # the parent's
-        self._client: RemoteRenderer | None = None
+        self.client: RemoteRenderer | None = None
+        self.broken = False
         self._outstanding = 0
         self._error: str | None = None
-        # At exit, before multiprocessing's own clean-up (atexit does not run in pool workers).
-        util.Finalize(self, self.shutdown, exitpriority=10)
+        # At exit, before multiprocessing's own clean-up (atexit does not run in pool workers); a
+        # static callback, so that a server given up on can be freed before then.
+        self._finalizer = util.Finalize(self, RenderServer._stop_process, args=(self._proc, self._conn, self.pid),
+                                        exitpriority=10)
+        self._send(list(sys.path))
 
     @property
     def alive(self) -> bool:
-        return self._proc.poll() is None
+        return not self.broken and self._proc.poll() is None
 
     def start(self, client: RemoteRenderer, args: tuple) -> None:
         """Make `client`'s renderer in the server (the one before it is stopped first)."""
-        if self._client is not None:
-            self.stop(self._client)
-        self._client, self._error = client, None
+        if self.client is not None:
+            self.stop(self.client)
+        self.client, self._error = client, None
         self.request(("renderer", *args))
 
     def stop(self, client: RemoteRenderer) -> None:
         """Free `client`'s renderer in the server; its frames not yet received are dropped."""
-        if client is not self._client:
+        if client is not self.client:
+            return
+        self.client = None
+        if self.broken:
             return
         try:
             self.request(("close",), check=False)
             self.wait(check=False)
         except RuntimeError:  # the server is gone: nothing is left to free
             pass
-        self._client, self._error = None, None
+        self._error = None
 
     def request(self, msg: tuple, check: bool = True) -> None:
         """Send a request once fewer than :attr:`IN_FLIGHT` are unanswered."""
@@ -209,15 +239,12 @@ class RenderServer:
             self._reply()
         if check:
             self._raise()
-        try:
-            self._conn.send(msg)
-        except OSError:
-            self._died()
+        self._send(msg)
         self._outstanding += 1
 
     def poll(self) -> None:
         """Take the replies that have arrived, without waiting."""
-        while self._outstanding and self._conn.poll():
+        while self._outstanding and not self.broken and self._conn.poll():
             self._reply()
         self._raise()
 
@@ -229,38 +256,57 @@ class RenderServer:
             self._raise()
 
     def shutdown(self) -> None:
-        """Stop the server process."""
-        if os.getpid() != self.pid:  # a fork of the parent: the server is not ours
+        """Stop the server process (now, rather than at exit)."""
+        self.broken = True
+        self._finalizer()
+
+    @staticmethod
+    def _stop_process(proc: subprocess.Popen, conn: Connection, pid: int) -> None:
+        if os.getpid() != pid:  # a fork of the parent: the server is not ours
             return
         try:
-            if self.alive:
-                self._conn.send(("exit",))
-                self._proc.wait(5)
-        except (OSError, subprocess.TimeoutExpired):
+            if proc.poll() is None:
+                conn.send(("exit",))
+                proc.wait(5)
+        except (OSError, ValueError, subprocess.TimeoutExpired):
             pass
-        if self.alive:
-            self._proc.kill()
-            self._proc.wait()
-        self._conn.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        conn.close()
+
+    def _send(self, msg) -> None:
+        if self.broken:
+            self._died()
+        try:
+            self._conn.send(msg)
+        except OSError:
+            self._died()
+        except BaseException:  # interrupted half way: the stream is unusable
+            self.shutdown()
+            raise
 
     def _reply(self) -> None:
+        if self.broken:
+            self._died()
         try:
             error, frames = self._conn.recv()
         except (EOFError, OSError):
             self._died()
+        except BaseException:
+            self.shutdown()
+            raise
         self._outstanding -= 1
         if error is not None and self._error is None:
             self._error = error
-        if frames and self._client is not None:
-            self._client._receive(frames)
+        if frames and self.client is not None:
+            self.client._receive(frames)
 
     def _died(self):
+        code = self._proc.poll()
         self._outstanding = 0
-        try:
-            self._proc.wait(1)
-        except subprocess.TimeoutExpired:
-            pass
-        raise RuntimeError(f"the render server process exited (code {self._proc.returncode}); "
+        self.shutdown()
+        raise RuntimeError(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
                            f"rerun to start a new one") from None
 
     def _raise(self) -> None:
@@ -301,19 +347,20 @@ class _Replica:
 
 def _serve(conn: Connection) -> None:
     """The server process: for each renderer in turn, frame states in, frames out."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     renderer: Renderer | None = None
     replica: _Replica | None = None
     postprocess, index = None, 0
     while True:
         try:
-            msg = conn.recv()
+            raw = conn.recv_bytes()
         except (EOFError, OSError):  # the parent is gone
             break
-        kind, error, frames = msg[0], None, []
-        if kind == "exit":
-            break
+        error, frames, kind = None, [], None
         try:
+            msg = pickle.loads(raw)
+            kind = msg[0]
+            if kind == "exit":
+                break
             if kind in ("renderer", "close") and renderer is not None:
                 renderer.close()
                 renderer = None
@@ -335,19 +382,30 @@ def _serve(conn: Connection) -> None:
         except Exception as exc:
             if renderer is not None:
                 renderer.close()
-            renderer = None
-            error = traceback.format_exception_only(exc)[-1].strip()
-        conn.send((error, frames))
+            renderer, frames = None, []
+            error = "".join(traceback.format_exception_only(exc)).strip().splitlines()[-1]
+        try:
+            conn.send((error, frames))
+        except OSError:  # the parent is gone
+            break
     if renderer is not None:
         renderer.close()
 
 
-_SERVER: RenderServer | None = None
+_SERVERS = threading.local()  # .server: this thread's RenderServer
 
 
 def render_server() -> RenderServer:
-    """This process's render server: started on first use, and again if it has died."""
-    global _SERVER
-    if _SERVER is None or _SERVER.pid != os.getpid() or not _SERVER.alive:
-        _SERVER = RenderServer()
-    return _SERVER
+    """This thread's render server: started on first use, and again if it has died or broken."""
+    server = getattr(_SERVERS, "server", None)
+    if server is None or server.pid != os.getpid() or not server.alive:
+        server = _SERVERS.server = RenderServer()
+    return server
+
+
+def shutdown() -> None:
+    """Stop this thread's render server now, if it has one (else it stops at exit)."""
+    server = getattr(_SERVERS, "server", None)
+    if server is not None and server.pid == os.getpid():
+        server.shutdown()
+        _SERVERS.server = None

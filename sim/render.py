@@ -116,7 +116,7 @@ class Renderer:
     ----------
     scene : SurgicalScene
         Or anything with its ``model``, ``data``, ``camera_id`` and ``config.max_render_size`` (a
-        replica of a scene's visual state, as :mod:`generators.writer` renders in another process).
+        replica of a scene's visual state, as :mod:`sim.remote` renders in another process).
     width, height : int
         Image size in pixels (at most ``scene.config.max_render_size``).
     modalities : tuple of str

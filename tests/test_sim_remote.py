@@ -58,13 +58,22 @@ def _tag_index(frame, index):  # a module-level postprocess (it must pickle into
 
 
 def test_an_error_in_the_server_is_raised_here_and_the_server_goes_on():
+    """The renderer that failed stays failed; the server serves the next one. A renderer whose
+    server has moved on to another renderer refuses work instead of mixing its frames in."""
     scene = SurgicalScene()
     with RemoteRenderer(scene, 32, 32, postprocess=operator.truediv) as r:  # dict / int: TypeError there
         r.snapshot()
         with pytest.raises(RuntimeError, match="render server: TypeError: unsupported operand"):
             r.collect()
-    with RemoteRenderer(scene, 32, 32) as r:  # the same server, still serving
-        assert r.render()["mask"].shape == (32, 32)
+        with pytest.raises(RuntimeError, match="this renderer failed"):
+            r.snapshot()
+    first = RemoteRenderer(scene, 32, 32)
+    with RemoteRenderer(scene, 32, 32) as second:  # the same server, still serving
+        assert second.render()["mask"].shape == (32, 32)
+        with pytest.raises(RuntimeError, match="renders for another RemoteRenderer"):
+            first.snapshot()
+        assert second.render()["mask"].shape == (32, 32)
+    first.close()
 
 
 def test_bad_arguments_fail_before_anything_is_sent():
