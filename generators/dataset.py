@@ -24,6 +24,7 @@ import functools
 import json
 import os
 import shutil
+import sys
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -378,9 +379,26 @@ class _FrameWriter:
 def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     """Generate one episode into ``out_dir/episodes/<id>`` (atomically); return its index line.
 
-    Runs in worker processes: takes and returns plain data only.
+    Runs in worker processes: takes and returns plain data only. If the render server (see
+    :func:`limit_threads`) dies during the episode, the episode is generated once more, with a new
+    server; the arrays are the same.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim.remote import ServerDied
+
+    spec = DatasetSpec.from_dict(spec_dict)
+    plan = EpisodePlan(**plan_dict)
+    final = Path(out_dir) / "episodes" / plan.id
+    if final.exists():
+        return index_line(json.loads((final / "meta.json").read_text()))
+    try:
+        return _generate_episode(spec, plan, final)
+    except ServerDied as e:  # once: the next try starts a new server, and gives the same arrays
+        print(f"stise: episode {plan.id}: {e}; generating it again", file=sys.stderr)
+        return _generate_episode(spec, plan, final)
+
+
+def _generate_episode(spec: DatasetSpec, plan: EpisodePlan, final: Path) -> dict:
     import zarr
 
     from generators import nuisance as nz
@@ -388,11 +406,6 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     from sim.remote import RemoteRenderer
     from sim.render import Renderer
 
-    spec = DatasetSpec.from_dict(spec_dict)
-    plan = EpisodePlan(**plan_dict)
-    final = Path(out_dir) / "episodes" / plan.id
-    if final.exists():
-        return index_line(json.loads((final / "meta.json").read_text()))
     task, cfg = episode_setup(spec, plan)
     values = plan.nuisance
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing

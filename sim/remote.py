@@ -58,6 +58,10 @@ FRAME_STATE = (("data", "qpos"), ("data", "mocap_pos"), ("data", "mocap_quat"),
                ("model", "cam_pos"), ("model", "cam_quat"), ("model", "light_pos"), ("model", "light_dir"))
 
 
+class ServerDied(RuntimeError):
+    """The render server process exited (or was killed) with work outstanding."""
+
+
 class RemoteRenderer:
     """A :class:`~sim.render.Renderer` whose rendering runs in a :class:`RenderServer`.
 
@@ -194,7 +198,9 @@ class RenderServer:
         code = (f"import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
                 f"from multiprocessing.connection import Connection; c = Connection({fd}); "
                 f"sys.path[:] = c.recv(); from sim.remote import _serve; _serve(c)")
-        self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(fd,), stdin=subprocess.DEVNULL)
+        # -X faulthandler: a crash in native code prints the Python stack it happened under.
+        self._proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-c", code], pass_fds=(fd,),
+                                      stdin=subprocess.DEVNULL)
         child.close()
         self._conn = Connection(parent.detach())
         self.pid = os.getpid()  # the parent's
@@ -306,8 +312,8 @@ class RenderServer:
         code = self._proc.poll()
         self._outstanding = 0
         self.shutdown()
-        raise RuntimeError(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
-                           f"rerun to start a new one") from None
+        raise ServerDied(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
+                         f"the next RemoteRenderer starts a new one") from None
 
     def _raise(self) -> None:
         if self._error is not None:

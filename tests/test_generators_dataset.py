@@ -209,8 +209,9 @@ def test_splits_by_surgeon_hold_out_whole_surgeons():
 
 def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_writes(tmp_path, monkeypatch):
     """With a thread budget of 2 an episode's frames render (and are corrupted) in a render server
-    process while the trial simulates: the same arrays as inline; the server dying mid-episode fails
-    the episode, which leaves no files behind, and the next episode gets a new server."""
+    process while the trial simulates: the same arrays as inline. The server dying mid-episode has
+    the episode generated again with a new server (the same arrays); dying on that try too fails
+    the episode, which leaves no files behind."""
     from generators import dataset
     from generators import nuisance as nz
     from sim.remote import render_server
@@ -226,21 +227,25 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
     for key in a.array_keys():
         assert a[key][:].tobytes() == b[key][:].tobytes(), key
 
-    on_frame = nz.on_frame
+    on_frame, kills = nz.on_frame, []
 
-    def killing(scene, values, seed, index):
-        if index == 20:
-            os.kill(render_server()._proc.pid, signal.SIGKILL)
-        return on_frame(scene, values, seed, index)
+    def killing(times):
+        def on(scene, values, seed, index):
+            if index == 20 and len(kills) < times:
+                kills.append(render_server()._proc.pid)
+                os.kill(kills[-1], signal.SIGKILL)
+            return on_frame(scene, values, seed, index)
+        return on
 
-    monkeypatch.setattr(nz, "on_frame", killing)
-    with pytest.raises(RuntimeError, match="render server process exited"):
-        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"))
-    assert list((tmp_path / "failed" / "episodes").iterdir()) == []
-    monkeypatch.setattr(nz, "on_frame", on_frame)
+    monkeypatch.setattr(nz, "on_frame", killing(1))
     dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "again"))
     c = zarr.open_group(str(tmp_path / "again" / "episodes" / plan.id / "data.zarr"), mode="r")
-    assert c["rgb"][:].tobytes() == a["rgb"][:].tobytes()
+    assert len(kills) == 1 and c["rgb"][:].tobytes() == a["rgb"][:].tobytes()
+    kills.clear()
+    monkeypatch.setattr(nz, "on_frame", killing(2))
+    with pytest.raises(RuntimeError, match="render server process exited"):
+        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"))
+    assert len(kills) == 2 and list((tmp_path / "failed" / "episodes").iterdir()) == []
 
 
 def test_worker_thread_caps_leave_user_settings_alone():
