@@ -49,7 +49,7 @@ from multiprocessing.connection import Connection
 
 import numpy as np
 
-from sim.render import MODALITIES, Renderer, camera_K, camera_T_world
+from sim.render import MODALITIES, CameraView, Renderer
 from sim.scene import SurgicalScene
 
 #: What a frame's image depends on that may change during an episode: (``"data"`` or ``"model"``,
@@ -62,11 +62,12 @@ class ServerDied(RuntimeError):
     """The render server process exited (or was killed) with work outstanding."""
 
 
-class RemoteRenderer:
+class RemoteRenderer(CameraView):
     """A :class:`~sim.render.Renderer` whose rendering runs in a :class:`RenderServer`.
 
-    Same arguments as :class:`~sim.render.Renderer`, the methods a trial uses (:meth:`snapshot`,
-    :meth:`collect`, :meth:`render`, the cameras, :meth:`close`), and the same frames. A snapshot
+    Same arguments as :class:`~sim.render.Renderer`, the same methods (:meth:`snapshot`,
+    :meth:`collect`, :meth:`render`, :meth:`close`, and the camera model of
+    :class:`~sim.render.CameraView`), and the same frames. A snapshot
     records the frame's :data:`FRAME_STATE`; ``collect(flush=False)`` returns the frames rendered
     so far without waiting, ``collect()`` waits for all of them.
 
@@ -101,20 +102,6 @@ class RemoteRenderer:
         self._failed: str | None = None
         self.server.start(self, (scene.model, scene.camera_id, scene.config.max_render_size,
                                  self.width, self.height, self.modalities, int(batch), postprocess))
-
-    def __enter__(self) -> RemoteRenderer:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def camera_K(self) -> np.ndarray:
-        """Pinhole intrinsics (3, 3), pixels (see :meth:`sim.render.Renderer.camera_K`)."""
-        return camera_K(self.scene, self.width, self.height)
-
-    def camera_T_world(self) -> np.ndarray:
-        """World -> camera transform (4, 4), OpenCV axes, at the data's current state."""
-        return camera_T_world(self.scene)
 
     def render(self) -> dict[str, np.ndarray]:
         """Render the current state now (and wait for it)."""

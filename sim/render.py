@@ -99,7 +99,40 @@ def _gl_context(width: int, height: int) -> mujoco.GLContext:
     return gl
 
 
-class Renderer:
+class CameraView:
+    """What every renderer of a scene's endoscope camera shares: its camera model, and closing on
+    leaving a ``with`` block. Subclasses set ``scene``, ``width``, ``height`` and define ``close``."""
+
+    scene: SurgicalScene
+    width: int
+    height: int
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def camera_K(self) -> np.ndarray:
+        """Pinhole intrinsics (3, 3), pixels; fx = fy (MuJoCo renders square pixels)."""
+        return camera_K(self.scene, self.width, self.height)
+
+    def camera_T_world(self) -> np.ndarray:
+        """World -> camera transform (4, 4), OpenCV axes, at the data's current state."""
+        return camera_T_world(self.scene)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points (N, 3) to pixels (N, 2); also returns camera-frame depth z (N,)."""
+        T, K = self.camera_T_world(), self.camera_K()
+        pc = np.asarray(points, float) @ T[:3, :3].T + T[:3, 3]
+        uvw = pc @ K.T
+        return uvw[:, :2] / uvw[:, 2:3], pc[:, 2]
+
+
+class Renderer(CameraView):
     """Render the endoscope camera of a :class:`~sim.scene.SurgicalScene`.
 
     Frames can be rendered one at a time (:meth:`render`) or in batches (:meth:`snapshot` the
@@ -208,28 +241,6 @@ class Renderer:
             self.close()
         except Exception:  # at interpreter exit EGL may already be gone; the OS frees it all then
             pass
-
-    def __enter__(self) -> "Renderer":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    # -- camera ----------------------------------------------------------------------------------
-    def camera_K(self) -> np.ndarray:
-        """Pinhole intrinsics (3, 3), pixels; fx = fy (MuJoCo renders square pixels)."""
-        return camera_K(self.scene, self.width, self.height)
-
-    def camera_T_world(self) -> np.ndarray:
-        """World -> camera transform (4, 4), OpenCV axes, at the data's current state."""
-        return camera_T_world(self.scene)
-
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Project world points (N, 3) to pixels (N, 2); also returns camera-frame depth z (N,)."""
-        T, K = self.camera_T_world(), self.camera_K()
-        pc = np.asarray(points, float) @ T[:3, :3].T + T[:3, 3]
-        uvw = pc @ K.T
-        return uvw[:, :2] / uvw[:, 2:3], pc[:, 2]
 
     # -- rendering -------------------------------------------------------------------------------
     def render(self) -> dict[str, np.ndarray]:
