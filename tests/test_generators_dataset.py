@@ -216,9 +216,9 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
     from generators import nuisance as nz
     from sim.remote import render_server
 
-    spec = load_spec(preset="tiny", overrides={"nuisance": {"image.noise": {"severity": 3},
-                                                            "camera.motion": {"severity": 4}}})
+    spec = load_spec(preset="tiny", overrides={"nuisance": {"*": "random"}})  # every factor, per-frame ones too
     plan = plan_episodes(spec)[0]
+    assert plan.nuisance["camera.motion"] != [0, 0]
     for budget in (1, 2):
         monkeypatch.setattr(dataset, "_THREADS", budget)
         dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / f"b{budget}"))
