@@ -46,11 +46,13 @@ import traceback
 from multiprocessing import util
 from collections.abc import Callable
 from multiprocessing.connection import Connection
+from types import SimpleNamespace
 
+import mujoco
 import numpy as np
 
 from sim.render import MODALITIES, CameraView, Renderer
-from sim.scene import SurgicalScene
+from sim.scene import SurgicalScene, refresh
 
 #: What a frame's image depends on that may change during an episode: (``"data"`` or ``"model"``,
 #: field). The server sets these on its replica, then recomputes the poses from them.
@@ -311,15 +313,9 @@ class RenderServer:
 class _Replica:
     """The visual state of a scene, as a :class:`~sim.render.Renderer` reads it."""
 
-    class _Config:
-        def __init__(self, max_render_size: int):
-            self.max_render_size = max_render_size
-
-    def __init__(self, model, camera_id: int, max_render_size: int):
-        import mujoco
-
+    def __init__(self, model: mujoco.MjModel, camera_id: int, max_render_size: int):
         self.model, self.data, self.camera_id = model, mujoco.MjData(model), camera_id
-        self.config = self._Config(max_render_size)
+        self.config = SimpleNamespace(max_render_size=max_render_size)
         self.setters, start = [], 0
         for where, name in FRAME_STATE:
             arr = getattr(getattr(self, where), name)
@@ -327,15 +323,11 @@ class _Replica:
             start += arr.size
 
     def set(self, state: np.ndarray) -> None:
-        """Take a frame's state and recompute what rendering reads (as ``SurgicalScene.refresh``
-        and ``nuisance.on_frame`` did for it)."""
-        import mujoco
-
+        """Take a frame's state and recompute the poses rendering reads, as the trial's
+        ``SurgicalScene.refresh`` and ``nuisance.on_frame`` (``mj_camlight``) did for it."""
         for arr, a, b in self.setters:
             arr.flat[:] = state[a:b]
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_comPos(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
+        refresh(self.model, self.data)
 
 
 def _serve(conn: Connection) -> None:

@@ -327,6 +327,15 @@ class GraspError(RuntimeError):
     """A grasp was asked for where the jaws cannot hold the needle."""
 
 
+def refresh(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Body, site, camera and light poses and com velocities for the data's ``qpos``/``qvel``
+    (:meth:`SurgicalScene.refresh`; a render server's replica runs it on each frame's state)."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_camlight(model, data)
+    mujoco.mj_comVel(model, data)
+
+
 class SurgicalScene:
     """A compiled suturing scene: model, data, arm indices, needle grasp state.
 
@@ -428,11 +437,7 @@ class SurgicalScene:
         much as another step; the next ``mj_step`` recomputes everything, so the trajectory is
         unchanged.
         """
-        m, d = self.model, self.data
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_camlight(m, d)
-        mujoco.mj_comVel(m, d)
+        refresh(self.model, self.data)
 
     def joint_positions(self, arm: str) -> np.ndarray:
         return self.data.qpos[self.arms[arm].qpos_adr].copy()
