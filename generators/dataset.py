@@ -340,28 +340,55 @@ def finish_frame(values: dict, seed: int, frame: dict[str, np.ndarray], index: i
 
 
 class _FrameWriter:
-    """Frame sink of :func:`generate_episode`: finishes each frame (:func:`finish_frame`, unless the
-    renderer did) and appends whole chunks of frames to the episode's zarr arrays as the frames
-    arrive, so an episode's images are never all in memory at once."""
+    """Frame sink of an episode: appends whole chunks of finished frames (:func:`finish_frame`) to
+    the episode's zarr arrays as they arrive, so an episode's images are never all in memory.
 
-    def __init__(self, group, chunk: int, finish=None):
-        self.group, self.chunk, self.finish = group, chunk, finish
+    It also makes the trial's renderer (:meth:`make_renderer`). In-process, the frames come
+    through the trial's ``frame_sink`` (this writer's ``__call__``) and are finished here. With
+    `remote`, a :class:`~sim.remote.RemoteRenderer` finishes them in its server and sends them here
+    itself, the last ones possibly after the trial has returned: :meth:`close` waits for them.
+    """
+
+    def __init__(self, group, chunk: int, finish, remote: bool = False):
+        self.group, self.chunk, self.finish, self.remote = group, chunk, finish, remote
         self.n = 0
         self.buffers: dict[str, list[np.ndarray]] = {}
         self.arrays: dict = {}
+        self.renderer = None
+        self._abandoned = False
+
+    def make_renderer(self, scene, width: int, height: int, modalities: tuple[str, ...]):
+        from sim.remote import RemoteRenderer
+        from sim.render import Renderer
+
+        if not self.remote:
+            return Renderer(scene, width, height, modalities=modalities)
+        self.renderer = RemoteRenderer(scene, width, height, modalities=modalities, postprocess=self.finish,
+                                       sink=self._append)
+        return self.renderer
 
     def __call__(self, frames: list[dict[str, np.ndarray]]) -> None:
+        self._append([self.finish(f, self.n + k) for k, f in enumerate(frames)])
+
+    def close(self) -> None:
+        """Wait for the last frames (from a remote renderer), then write the last partial chunks."""
+        if self.renderer is not None:
+            self.renderer.join()
+        self._write(final=True)
+
+    def abandon(self) -> None:
+        """Drop every frame from now on (the episode failed; its directory is being removed)."""
+        self._abandoned = True
+        self.buffers.clear()
+
+    def _append(self, frames: list[dict[str, np.ndarray]]) -> None:
+        if self._abandoned:
+            return
         for f in frames:
-            if self.finish is not None:
-                f = self.finish(f, self.n)
             for key, img in f.items():
                 self.buffers.setdefault(key, []).append(img)
             self.n += 1
         self._write(final=False)
-
-    def close(self) -> None:
-        """Write the last partial chunks."""
-        self._write(final=True)
 
     def _write(self, final: bool) -> None:
         for key, buf in self.buffers.items():
@@ -383,47 +410,125 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
     :func:`limit_threads`) dies during the episode, the episode is generated once more, with a new
     server; the arrays are the same.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from sim.remote import ServerDied
 
+    try:
+        return _finish(_start(spec_dict, plan_dict, out_dir))
+    except ServerDied as e:  # once: the next try starts a new server, and gives the same arrays
+        print(f"stise: episode {plan_dict['id']}: {e}; generating it again", file=sys.stderr)
+        return _finish(_start(spec_dict, plan_dict, out_dir))
+
+
+def generate_in_turn(jobs: list[tuple[dict, dict, str]]) -> Iterable[dict]:
+    """Generate episodes (:func:`generate_episode`'s arguments) one after another in this process,
+    yielding their index lines; a one-worker run's loop.
+
+    Where the frames render in a server (see :func:`limit_threads`), an episode is committed after
+    the next one's trial has run: that trial simulates while the server renders the last frames of
+    the one before, so neither process waits for the other at an episode's end. If the server dies,
+    the (at most two) episodes under way are generated once more, one by one, with a new server.
+    """
+    from sim.remote import ServerDied, render_server
+
+    if jobs and jobs[0][0]["image"]["modalities"] and thread_budget() >= 2:
+        render_server()  # started now, its interpreter starts while the first scene builds
+    waiting = None  # (job, second step) of an episode whose last frames are rendering
+    try:
+        for job in [*jobs, None]:
+            started, done = None, None
+            try:
+                started = _start(*job) if job is not None else None
+                done = _finish(waiting[1]) if waiting is not None else None
+            except ServerDied as e:
+                lost = [j for j in (waiting and waiting[0], job) if j is not None]
+                _close(started)
+                if waiting is not None:
+                    waiting[1].close()
+                    waiting = None
+                print(f"stise: episodes {', '.join(j[1]['id'] for j in lost)}: {e}; generating them again",
+                      file=sys.stderr)
+                for j in lost:
+                    yield _finish(_start(*j))
+                continue
+            except BaseException:
+                _close(started)
+                raise
+            waiting = (job, started) if _pending(started) else None
+            for line in (done, started):
+                if isinstance(line, dict):
+                    yield line
+    finally:
+        if waiting is not None:
+            waiting[1].close()
+
+
+def _start(spec_dict: dict, plan_dict: dict, out_dir: str):
+    """Run an episode's trial: its index line if that finished the episode (or it was done
+    already), else its second step (:func:`_finish` it)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
     spec = DatasetSpec.from_dict(spec_dict)
     plan = EpisodePlan(**plan_dict)
     final = Path(out_dir) / "episodes" / plan.id
     if final.exists():
         return index_line(json.loads((final / "meta.json").read_text()))
+    steps = _episode_steps(spec, plan, final)
     try:
-        return _generate_episode(spec, plan, final)
-    except ServerDied as e:  # once: the next try starts a new server, and gives the same arrays
-        print(f"stise: episode {plan.id}: {e}; generating it again", file=sys.stderr)
-        return _generate_episode(spec, plan, final)
+        next(steps)
+    except StopIteration as stop:
+        return stop.value
+    return steps
 
 
-def _generate_episode(spec: DatasetSpec, plan: EpisodePlan, final: Path) -> dict:
+def _finish(started) -> dict:
+    """The index line of an episode `_start` gave: its second step run (waits for its last frames
+    and commits the episode), where it had one."""
+    if not _pending(started):
+        return started
+    try:
+        next(started)
+    except StopIteration as stop:
+        return stop.value
+    raise AssertionError("an episode's steps are two")
+
+
+def _pending(started) -> bool:
+    return started is not None and not isinstance(started, dict)
+
+
+def _close(started) -> None:
+    if _pending(started):
+        started.close()  # its clean-up runs: nothing of the episode is left on disk
+
+
+def _episode_steps(spec: DatasetSpec, plan: EpisodePlan, final: Path):
+    """Generate an episode in two steps (a generator): the trial, and then, where its frames render
+    in a server and so may still be rendering, the wait for them and the commit (the generator's
+    return value is the index line). The episode becomes visible only when complete; a failure
+    or a ``close()`` between the steps leaves nothing on disk."""
     import zarr
 
     from generators import nuisance as nz
     from generators.suture import run_trial
-    from sim.remote import RemoteRenderer
-    from sim.render import Renderer
 
     task, cfg = episode_setup(spec, plan)
     values = plan.nuisance
     images = bool(spec.image.modalities)  # a kinematics-only dataset renders nothing
     tmp = final.parent / f".tmp-{plan.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
+    writer = None
     try:
         group = zarr.open_group(str(tmp / "data.zarr"), mode="w")
-        finish = functools.partial(finish_frame, values, plan.seed)
         # With a core to spare, the frames render (and are finished) in a process beside the trial.
-        remote = images and thread_budget() >= 2
-        writer = _FrameWriter(group, spec.chunk_frames, finish=None if remote else finish)
+        writer = _FrameWriter(group, spec.chunk_frames, functools.partial(finish_frame, values, plan.seed),
+                              remote=images and thread_budget() >= 2)
         res = run_trial(task, plan.seed, scene_config=cfg,
                         image_size=(spec.image.width, spec.image.height) if images else None,
                         modalities=spec.image.modalities,
                         after_build=lambda scene: nz.apply_parametric(scene, values),
                         before_frame=lambda scene, i: nz.on_frame(scene, values, plan.seed, i),
-                        frame_sink=writer,
-                        make_renderer=functools.partial(RemoteRenderer, postprocess=finish) if remote else Renderer)
+                        frame_sink=writer, make_renderer=writer.make_renderer)
+        if writer.renderer is not None:
+            yield  # the last frames render while the caller goes on (generate_in_turn: the next trial)
         writer.close()
         arrays = res.arrays
         arrays["kinematics"] = nz.corrupt_kinematics(arrays["kinematics"], res.meta["kinematics_columns"], values,
@@ -441,6 +546,8 @@ def _generate_episode(spec: DatasetSpec, plan: EpisodePlan, final: Path) -> dict
         (tmp / "meta.json").write_text(json.dumps(_jsonable(meta), indent=1))
         os.replace(tmp, final)
     except BaseException:
+        if writer is not None:
+            writer.abandon()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return index_line(meta)
@@ -647,8 +754,7 @@ def _ray_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
 
 def _run_local(jobs, workers: int, _address) -> Iterable[dict]:
     if workers == 1:
-        for job in jobs:
-            yield generate_episode(*job)
+        yield from generate_in_turn(jobs)
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed

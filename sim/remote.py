@@ -6,7 +6,11 @@ replica of the scene's visual state, sets each frame's state on it, recomputes t
 with a :class:`~sim.render.Renderer` of the same arguments (so in the same batches and tiles) and
 sends the frames back. The frames are bit-identical to the ones the renderer would have made in
 the caller's process (the tests check it), while the caller goes on simulating: on a machine
-with a core to spare, simulation and rendering overlap instead of taking turns.
+with a core to spare, simulation and rendering overlap instead of taking turns. Several renderers
+may share a server, which answers their requests in order; with a `sink`, a renderer's frames
+reach the caller as they arrive, so its last ones can render while the caller, done with its
+snapshots, goes on (dataset generation starts the next episode's trial then, with the next
+renderer).
 
 Why a process: the simulating thread holds the GIL most of the time, and a render thread beside
 it waited for every hand-off (a bare render thread fell from 179 to 67 frames/s).
@@ -38,9 +42,11 @@ from __future__ import annotations
 
 import os
 import pickle
+import queue
 import socket
 import subprocess
 import sys
+import itertools
 import threading
 import traceback
 from multiprocessing import util
@@ -69,9 +75,16 @@ class RemoteRenderer(CameraView):
 
     Same arguments as :class:`~sim.render.Renderer`, the same methods (:meth:`snapshot`,
     :meth:`collect`, :meth:`render`, :meth:`close`, and the camera model of
-    :class:`~sim.render.CameraView`), and the same frames. A snapshot
-    records the frame's :data:`FRAME_STATE`; ``collect(flush=False)`` returns the frames rendered
-    so far without waiting, ``collect()`` waits for all of them.
+    :class:`~sim.render.CameraView`), and the same frames. A snapshot records the frame's
+    :data:`FRAME_STATE`; ``collect(flush=False)`` returns the frames rendered so far without
+    waiting, ``collect()`` waits for all of them. Several renderers may share a server, their
+    work interleaved: each gets its own frames.
+
+    With a `sink`, frames go there instead, in order, as they arrive (during any call that talks
+    to the server, this renderer's or another's): :meth:`collect` returns nothing and never waits
+    (``collect()`` sends the last snapshots on), :meth:`close` ends the snapshots but not the
+    delivery, and :meth:`join` waits for the last frame. The caller may so start on other work,
+    a next episode with a next renderer, while this one's last frames render.
 
     Parameters
     ----------
@@ -82,31 +95,51 @@ class RemoteRenderer(CameraView):
         counted from this renderer's first) before it is sent back: per-frame work that can then
         overlap the caller's too. Must pickle by reference to a module the server can import (a
         module-level function or a partial of one; not one defined in a ``__main__`` script).
+    sink : callable, optional
+        ``sink(frames)`` takes the frames as they arrive (see above). An exception it raises
+        fails this renderer (raised by its next call or :meth:`join`), not the call it came in.
     server : RenderServer, optional
-        Default: this process's (:func:`render_server`).
+        Default: this thread's (:func:`render_server`).
+
+    Examples
+    --------
+    >>> from sim.scene import SurgicalScene
+    >>> got = []
+    >>> r = RemoteRenderer(SurgicalScene(), 32, 32, sink=got.extend)
+    >>> r.snapshot(); r.collect(); r.close()   # nothing waits
+    []
+    >>> r.join(); len(got)
+    1
     """
 
     SEND = 8  # snapshots a request carries
+    _ids = itertools.count()
 
     def __init__(self, scene: SurgicalScene, width: int, height: int,
                  modalities: tuple[str, ...] = MODALITIES, batch: int = 16,
                  postprocess: Callable[[dict[str, np.ndarray], int], dict[str, np.ndarray]] | None = None,
+                 sink: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
                  server: RenderServer | None = None):
         Renderer.check_args(scene, width, height, modalities, batch)
         self.scene, self.width, self.height = scene, int(width), int(height)
         self.modalities = tuple(mod for mod in MODALITIES if mod in modalities)
         self.server = server if server is not None else render_server()
+        self.id = next(self._ids)
+        self.sink = sink
         self._fields = [(getattr(scene, where), name) for where, name in FRAME_STATE]
         self._states: list[np.ndarray] = []
         self._done: list[dict[str, np.ndarray]] = []
         self._uncollected = 0  # snapshots whose frames collect() has not returned yet
+        self.outstanding = 0  # this renderer's requests the server has not answered yet
         self._closed = False
-        self._failed: str | None = None
-        self.server.start(self, (scene.model, scene.camera_id, scene.config.max_render_size,
-                                 self.width, self.height, self.modalities, int(batch), postprocess))
+        self._failed: RuntimeError | None = None  # why this renderer failed (a ServerDied if its server did)
+        self._request(("renderer", scene.model, scene.camera_id, scene.config.max_render_size,
+                       self.width, self.height, self.modalities, int(batch), postprocess))
 
     def render(self) -> dict[str, np.ndarray]:
         """Render the current state now (and wait for it)."""
+        if self.sink is not None:
+            raise RuntimeError("this renderer sends its frames to its sink: render() needs one without a sink")
         if self._uncollected:
             raise RuntimeError("collect() the snapshotted frames before rendering a single one")
         self.snapshot()
@@ -122,61 +155,82 @@ class RemoteRenderer(CameraView):
 
     def collect(self, flush: bool = True) -> list[dict[str, np.ndarray]]:
         """The frames rendered and not yet collected, in order; with `flush` (the default) every
-        snapshot's, waiting for them (as :meth:`sim.render.Renderer.collect`)."""
+        snapshot's, waiting for them (as :meth:`sim.render.Renderer.collect`). With a sink: sends
+        the last snapshots on (with `flush`) and returns ``[]`` at once."""
         self._check()
-        try:
-            if flush:
-                self._send()
-                self.server.request(("flush",))
-                self.server.wait()
-            else:
-                self.server.poll()
-        except RuntimeError as e:  # the server failed this renderer's work: it stays failed
-            self._failed = str(e)
-            raise
+        if flush:
+            self._send()
+            self._request(("flush",))
+            if self.sink is None:
+                self.join()
+        else:
+            self.server.poll()
+            self._check()
         out, self._done = self._done, []
         self._uncollected -= len(out)
         return out
 
+    def join(self) -> None:
+        """Wait until the server has answered every request of this renderer (with a sink: until
+        the frames of every snapshot sent have reached it); raise its failure if it failed."""
+        if self._failed is None:
+            self.server.wait(self)
+        self._check(closed_ok=True)
+
     def close(self) -> None:
-        """Tell the server this renderer is done (it frees its GL resources); frames not collected are dropped."""
+        """No more snapshots; the server frees this renderer's GL resources after the work sent. Frames
+        not yet received are dropped, unless there is a sink: they go on to it (:meth:`join` waits)."""
         if not self._closed:
             self._closed = True
             self._states.clear()
-            self.server.stop(self)
+            if not self.server.broken:
+                self._request(("close",), check=False)
 
-    def _check(self) -> None:
-        if self._closed:
+    def _check(self, closed_ok: bool = False) -> None:
+        if self._closed and not closed_ok:
             raise RuntimeError("the renderer is closed")
         if self._failed is not None:
-            raise RuntimeError(f"{self._failed} (this renderer failed: make a new one)")
-        if self.server.client is not self:
-            raise RuntimeError("the render server now renders for another RemoteRenderer: make a new one")
+            raise type(self._failed)(f"{self._failed} (this renderer failed: make a new one)")
+
+    def _request(self, msg: tuple, check: bool = True) -> None:
+        if check:
+            self._check()
+        try:
+            self.server.request(self, msg)
+        except ServerDied as e:
+            self._failed = e
+            raise
 
     def _send(self) -> None:
         if self._states:
             states, self._states = np.stack(self._states), []
-            try:
-                self.server.request(("states", states))
-            except RuntimeError as e:
-                self._failed = str(e)
-                raise
+            self._request(("states", states))
 
-    def _receive(self, frames: list[dict[str, np.ndarray]]) -> None:
-        if not self._closed:
+    def _receive(self, error: str | None, frames: list[dict[str, np.ndarray]]) -> None:
+        """A reply from the server: its error fails this renderer; its frames are kept, or sunk."""
+        if error is not None and self._failed is None:
+            self._failed = RuntimeError(f"render server: {error}")
+        if not frames or self._failed is not None:
+            return
+        if self.sink is not None:
+            try:
+                self.sink(frames)
+            except Exception as exc:  # raised by this renderer's next call, not the one it came in
+                self._failed = RuntimeError(f"the frame sink raised {type(exc).__name__}: {exc}")
+        elif not self._closed:
             self._done.extend(frames)
 
 
 class RenderServer:
-    """A child process that renders for one :class:`RemoteRenderer` at a time (see the module notes).
+    """A child process that renders for :class:`RemoteRenderer` s (see the module notes).
 
-    Requests go down a socket and each gets one reply, ``(error, frames)``; at most
-    :attr:`IN_FLIGHT` are unanswered, so a caller that outruns the rendering waits for it. An
-    error in the server is raised in the caller at its next request or collect, and the server
-    drops that renderer's work. If the server dies, or an exception (a Ctrl-C) interrupts a
-    request or a reply half way, the server is killed and marked broken; :func:`render_server`
-    then starts a new one. One thread at a time may use a server (:func:`render_server` gives
-    each thread its own).
+    Requests go down a socket and each gets one reply, ``(renderer id, error, frames)``, in order;
+    at most :attr:`IN_FLIGHT` are unanswered, so a caller that outruns the rendering waits for it.
+    Each reply goes to the renderer that made the request. An error in the server fails that
+    renderer only (the server drops its work and goes on). If the server dies, or an exception (a
+    Ctrl-C) interrupts a request or a reply half way, the server is killed and marked broken: every
+    renderer it served raises :class:`ServerDied`, and :func:`render_server` starts a new one. One
+    thread at a time may use a server (:func:`render_server` gives each thread its own).
     """
 
     IN_FLIGHT = 6  # requests unanswered: up to 48 snapshots (3 render batches) ahead of the rendering
@@ -193,10 +247,9 @@ class RenderServer:
         child.close()
         self._conn = Connection(parent.detach())
         self.pid = os.getpid()  # the parent's
-        self.client: RemoteRenderer | None = None
         self.broken = False
         self._outstanding = 0
-        self._error: str | None = None
+        self._waiting: dict[int, RemoteRenderer] = {}  # renderers with requests unanswered, by id
         # At exit, before multiprocessing's own clean-up (atexit does not run in pool workers); a
         # static callback, so that a server given up on can be freed before then.
         self._finalizer = util.Finalize(self, RenderServer._stop_process, args=(self._proc, self._conn, self.pid),
@@ -207,48 +260,24 @@ class RenderServer:
     def alive(self) -> bool:
         return not self.broken and self._proc.poll() is None
 
-    def start(self, client: RemoteRenderer, args: tuple) -> None:
-        """Make `client`'s renderer in the server (the one before it is stopped first)."""
-        if self.client is not None:
-            self.stop(self.client)
-        self.client, self._error = client, None
-        self.request(("renderer", *args))
-
-    def stop(self, client: RemoteRenderer) -> None:
-        """Free `client`'s renderer in the server; its frames not yet received are dropped."""
-        if client is not self.client:
-            return
-        self.client = None
-        if self.broken:
-            return
-        try:
-            self.request(("close",), check=False)
-            self.wait(check=False)
-        except RuntimeError:  # the server is gone: nothing is left to free
-            pass
-        self._error = None
-
-    def request(self, msg: tuple, check: bool = True) -> None:
-        """Send a request once fewer than :attr:`IN_FLIGHT` are unanswered."""
+    def request(self, client: RemoteRenderer, msg: tuple) -> None:
+        """Send `client`'s request (``(kind, ...)``) once fewer than :attr:`IN_FLIGHT` are unanswered."""
         while self._outstanding >= self.IN_FLIGHT:
             self._reply()
-        if check:
-            self._raise()
-        self._send(msg)
+        self._send((msg[0], client.id, *msg[1:]))
         self._outstanding += 1
+        client.outstanding += 1
+        self._waiting[client.id] = client
 
     def poll(self) -> None:
         """Take the replies that have arrived, without waiting."""
         while self._outstanding and not self.broken and self._conn.poll():
             self._reply()
-        self._raise()
 
-    def wait(self, check: bool = True) -> None:
-        """Take every reply (waiting for them)."""
-        while self._outstanding:
+    def wait(self, client: RemoteRenderer | None = None) -> None:
+        """Take replies until `client`'s requests (default: every request) are answered."""
+        while client.outstanding if client is not None else self._outstanding:
             self._reply()
-        if check:
-            self._raise()
 
     def shutdown(self) -> None:
         """Stop the server process (now, rather than at exit)."""
@@ -285,29 +314,30 @@ class RenderServer:
         if self.broken:
             self._died()
         try:
-            error, frames = self._conn.recv()
+            rid, error, frames = self._conn.recv()
         except (EOFError, OSError):
             self._died()
         except BaseException:
             self.shutdown()
             raise
         self._outstanding -= 1
-        if error is not None and self._error is None:
-            self._error = error
-        if frames and self.client is not None:
-            self.client._receive(frames)
+        client = self._waiting[rid]
+        client.outstanding -= 1
+        if not client.outstanding:
+            del self._waiting[rid]
+        client._receive(error, frames)
 
     def _died(self):
         code = self._proc.poll()
+        died = ServerDied(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
+                          f"the next RemoteRenderer starts a new one")
         self._outstanding = 0
+        for client in self._waiting.values():  # their frames will not come
+            client.outstanding = 0
+            client._failed = client._failed or died
+        self._waiting.clear()
         self.shutdown()
-        raise ServerDied(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
-                         f"the next RemoteRenderer starts a new one") from None
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise RuntimeError(f"render server: {error}")
+        raise died from None
 
 
 class _Replica:
@@ -331,50 +361,60 @@ class _Replica:
 
 
 def _serve(conn: Connection) -> None:
-    """The server process: for each renderer in turn, frame states in, frames out."""
-    renderer: Renderer | None = None
-    replica: _Replica | None = None
-    postprocess, index = None, 0
+    """The server process: frame states in, frames out, for each renderer by its id."""
+    renderers: dict[int, list] = {}  # id -> [replica, Renderer, postprocess, frames sent so far]
+    # Requests are read on a thread of their own: a caller sending a large one (a new renderer's
+    # model) while this process sends it frames must not wait for it to read them (both would wait).
+    requests: queue.SimpleQueue = queue.SimpleQueue()
+    threading.Thread(target=_read_requests, args=(conn, requests), daemon=True).start()
     while True:
-        try:
-            raw = conn.recv_bytes()
-        except (EOFError, OSError):  # the parent is gone
+        raw = requests.get()
+        if raw is None:  # the parent is gone
             break
-        error, frames, kind = None, [], None
+        error, frames, rid = None, [], None
         try:
             msg = pickle.loads(raw)
             kind = msg[0]
             if kind == "exit":
                 break
-            if kind in ("renderer", "close") and renderer is not None:
-                renderer.close()
-                renderer = None
+            rid = msg[1]
             if kind == "renderer":
-                model, cid, max_size, w, h, modalities, batch, postprocess = msg[1:]
+                model, cid, max_size, w, h, modalities, batch, postprocess = msg[2:]
                 replica = _Replica(model, cid, max_size)
-                renderer = Renderer(replica, w, h, modalities=modalities, batch=batch)
-                index = 0
-            elif kind == "states" and renderer is not None:  # after an error the rest is dropped
-                for state in msg[1]:
-                    replica.set(state)
-                    renderer.snapshot()
-                frames = renderer.collect(flush=False)
-            elif kind == "flush" and renderer is not None:
-                frames = renderer.collect(flush=True)
-            if postprocess is not None:
-                frames = [postprocess(f, index + k) for k, f in enumerate(frames)]
-            index += len(frames)
+                renderers[rid] = [replica, Renderer(replica, w, h, modalities=modalities, batch=batch), postprocess, 0]
+            elif kind == "close" and rid in renderers:
+                renderers.pop(rid)[1].close()
+            elif rid in renderers:  # "states" or "flush"; after an error the renderer's work is dropped
+                entry = renderers[rid]
+                replica, renderer, postprocess, index = entry
+                if kind == "states":
+                    for state in msg[2]:
+                        replica.set(state)
+                        renderer.snapshot()
+                frames = renderer.collect(flush=kind == "flush")
+                if postprocess is not None:
+                    frames = [postprocess(f, index + k) for k, f in enumerate(frames)]
+                entry[3] += len(frames)
         except Exception as exc:
-            if renderer is not None:
-                renderer.close()
-            renderer, frames = None, []
+            if rid in renderers:
+                renderers.pop(rid)[1].close()
+            frames = []
             error = "".join(traceback.format_exception_only(exc)).strip().splitlines()[-1]
         try:
-            conn.send((error, frames))
+            conn.send((rid, error, frames))
         except OSError:  # the parent is gone
             break
-    if renderer is not None:
-        renderer.close()
+    for entry in renderers.values():
+        entry[1].close()
+
+
+def _read_requests(conn: Connection, requests: queue.SimpleQueue) -> None:
+    while True:
+        try:
+            requests.put(conn.recv_bytes())
+        except (EOFError, OSError):
+            requests.put(None)
+            return
 
 
 _SERVERS = threading.local()  # .server: this thread's RenderServer

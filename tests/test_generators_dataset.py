@@ -248,6 +248,72 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
     assert len(kills) == 2 and list((tmp_path / "failed" / "episodes").iterdir()) == []
 
 
+def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if_the_server_dies(tmp_path, monkeypatch):
+    """With a render server, a one-worker run starts episode k+1's trial before it commits episode
+    k (whose last frames render meanwhile), and writes what episode-by-episode in-process
+    generation writes. A server killed during a trial costs the episodes under way: they are
+    generated again (the same arrays); killed on that try too, the run fails and leaves no
+    partial episode."""
+    from generators import dataset, suture
+    from generators import nuisance as nz
+    from sim.remote import render_server
+
+    spec = load_spec(preset="tiny", overrides={"nuisance": {"*": "random"}})
+    plans = plan_episodes(spec)[:3]
+
+    def jobs(out):
+        return [(spec.to_dict(), dataclasses.asdict(p), str(out)) for p in plans]
+
+    def committed(out):
+        eps = out / "episodes"
+        return sorted(d.name for d in eps.iterdir() if not d.name.startswith(".")) if eps.exists() else []
+
+    def assert_same_episodes(a, b):
+        assert committed(a) == committed(b) == [p.id for p in plans]
+        for eid in committed(a):
+            za, zb = (zarr.open_group(str(out / "episodes" / eid / "data.zarr"), mode="r") for out in (a, b))
+            assert sorted(za.array_keys()) == sorted(zb.array_keys())
+            for key in za.array_keys():
+                assert za[key][:].tobytes() == zb[key][:].tobytes(), (eid, key)
+
+    monkeypatch.setattr(dataset, "_THREADS", 1)  # the reference: in-process, one episode at a time
+    reference = [dataset.generate_episode(*job) for job in jobs(tmp_path / "ref")]
+
+    monkeypatch.setattr(dataset, "_THREADS", 2)
+    run_trial, seen = suture.run_trial, []
+
+    def watched(task, seed, **kw):  # at each trial's start: the episodes committed by then
+        seen.append(committed(tmp_path / "overlap"))
+        return run_trial(task, seed, **kw)
+
+    monkeypatch.setattr(suture, "run_trial", watched)
+    lines = list(dataset.generate_in_turn(jobs(tmp_path / "overlap")))
+    monkeypatch.setattr(suture, "run_trial", run_trial)
+    assert seen == [[], [], [plans[0].id]]
+    assert sorted(l["id"] for l in lines) == [p.id for p in plans] and lines == reference
+    assert_same_episodes(tmp_path / "ref", tmp_path / "overlap")
+
+    on_frame, kills = nz.on_frame, []
+
+    def killing(seeds):  # kill the server at frame 20 of the trials of these seeds, in turn
+        def on(scene, values, seed, index):
+            if index == 20 and len(kills) < len(seeds) and seed == seeds[len(kills)]:
+                kills.append(render_server()._proc.pid)
+                os.kill(kills[-1], signal.SIGKILL)
+            return on_frame(scene, values, seed, index)
+        return on
+
+    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed]))  # episode 0 is waiting then
+    lines = list(dataset.generate_in_turn(jobs(tmp_path / "again")))
+    assert len(kills) == 1 and sorted(lines, key=lambda l: l["id"]) == reference
+    assert_same_episodes(tmp_path / "ref", tmp_path / "again")
+    kills.clear()
+    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed, plans[0].seed]))  # and episode 0's second try
+    with pytest.raises(RuntimeError, match="render server process exited"):
+        list(dataset.generate_in_turn(jobs(tmp_path / "failed")))
+    assert len(kills) == 2 and list((tmp_path / "failed" / "episodes").iterdir()) == []
+
+
 def test_worker_thread_caps_leave_user_settings_alone():
     code = ("import os, cv2; from generators.dataset import limit_threads; limit_threads(1); "
             "print(os.environ['LP_NUM_THREADS'], cv2.getNumThreads())")

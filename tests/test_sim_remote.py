@@ -58,22 +58,85 @@ def _tag_index(frame, index):  # a module-level postprocess (it must pickle into
 
 
 def test_an_error_in_the_server_is_raised_here_and_the_server_goes_on():
-    """The renderer that failed stays failed; the server serves the next one. A renderer whose
-    server has moved on to another renderer refuses work instead of mixing its frames in."""
+    """The renderer that failed stays failed; the server serves the others, one made before the
+    failure included."""
     scene = SurgicalScene()
+    before = RemoteRenderer(scene, 32, 32)
     with RemoteRenderer(scene, 32, 32, postprocess=operator.truediv) as r:  # dict / int: TypeError there
         r.snapshot()
         with pytest.raises(RuntimeError, match="render server: TypeError: unsupported operand"):
             r.collect()
         with pytest.raises(RuntimeError, match="this renderer failed"):
             r.snapshot()
-    first = RemoteRenderer(scene, 32, 32)
-    with RemoteRenderer(scene, 32, 32) as second:  # the same server, still serving
-        assert second.render()["mask"].shape == (32, 32)
-        with pytest.raises(RuntimeError, match="renders for another RemoteRenderer"):
-            first.snapshot()
-        assert second.render()["mask"].shape == (32, 32)
-    first.close()
+    with RemoteRenderer(scene, 32, 32) as after:  # the same server, still serving
+        assert after.render()["mask"].shape == (32, 32)
+    assert before.render()["mask"].shape == (32, 32)
+    before.close()
+
+
+def test_renderers_sharing_a_server_interleave_and_each_gets_its_own_frames():
+    """Two scenes moving apart, their snapshots interleaved on one server (the second renderer made
+    while the first has work in flight): each renderer's frames are its own scene's, as a local
+    Renderer renders them."""
+    scenes = [SurgicalScene() for _ in range(4)]
+    scenes[1].model.cam_pos[scenes[1].camera_id] += (0.004, 0.0, 0.0)  # the second pair looks elsewhere
+    scenes[3].model.cam_pos[scenes[3].camera_id] += (0.004, 0.0, 0.0)
+    local = [Renderer(scenes[0], 32, 32), Renderer(scenes[1], 32, 32)]
+    first = RemoteRenderer(scenes[2], 32, 32)
+    for _ in zip(_moves(scenes[0], 5), _moves(scenes[2], 5)):
+        local[0].snapshot()
+        first.snapshot()
+    second = RemoteRenderer(scenes[3], 32, 32)
+    assert first.server is second.server
+    for _ in zip(_moves(scenes[0], 12), _moves(scenes[1], 12), _moves(scenes[2], 12), _moves(scenes[3], 12)):
+        for r in (*local, first, second):
+            r.snapshot()
+    got = [first.collect(), second.collect()]
+    for remote, loc, frames in zip((first, second), local, got):
+        want = loc.collect()
+        assert len(frames) == len(want) == (17 if loc is local[0] else 12)
+        for g, w in zip(frames, want):
+            assert all(g[key].tobytes() == w[key].tobytes() for key in w)
+        remote.close()
+        loc.close()
+    assert got[0][-1]["rgb"].tobytes() != got[1][-1]["rgb"].tobytes()
+
+
+def test_a_sink_takes_the_frames_as_they_arrive_and_join_waits_for_the_last():
+    """With a sink nothing waits: collect() and close() return at once, the frames reach the sink
+    in order while another renderer is served (or on join), equal to a local Renderer's. A sink
+    that raises fails its own renderer (at join), not the renderer whose call its frames came in."""
+    a, b = SurgicalScene(), SurgicalScene()
+    got: list = []
+    with Renderer(a, 48, 32) as local:
+        remote = RemoteRenderer(b, 48, 32, postprocess=_tag_index, sink=got.extend)
+        for _ in zip(_moves(a, 21), _moves(b, 21)):
+            local.snapshot()
+            remote.snapshot()
+        assert remote.collect() == [] and remote.outstanding > 0
+        remote.close()
+        with pytest.raises(RuntimeError, match=r"render\(\) needs one without a sink"):
+            RemoteRenderer(b, 16, 16, sink=got.extend).render()
+        with RemoteRenderer(b, 16, 16) as other:  # its reply comes after all of the first's
+            other.render()
+        assert remote.outstanding == 0 and len(got) == 21
+        remote.join()
+        want = local.collect()
+    assert [g.pop("index") for g in got] == list(range(21))
+    for g, w in zip(got, want):
+        assert all(g[key].tobytes() == w[key].tobytes() for key in w)
+
+    def full(frames):
+        raise OSError("no space left on device")
+
+    failing = RemoteRenderer(b, 16, 16, sink=full)
+    failing.snapshot()
+    failing.collect()
+    with RemoteRenderer(b, 16, 16) as other:
+        other.render()  # the failing sink's frames came in here; this call is not the one to fail
+    with pytest.raises(RuntimeError, match="the frame sink raised OSError: no space left"):
+        failing.join()
+    failing.close()
 
 
 def test_bad_arguments_fail_before_anything_is_sent():
