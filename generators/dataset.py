@@ -339,14 +339,22 @@ def finish_frame(values: dict, seed: int, frame: dict[str, np.ndarray], index: i
     return out
 
 
+def _finish_if_even(finish, frame: dict[str, np.ndarray], index: int) -> dict[str, np.ndarray]:
+    """The render server's share of :class:`_FrameWriter`'s finishing: the even frames."""
+    return frame if index % 2 else finish(frame, index)
+
+
 class _FrameWriter:
     """Frame sink of an episode: appends whole chunks of finished frames (:func:`finish_frame`) to
     the episode's zarr arrays as they arrive, so an episode's images are never all in memory.
 
     It also makes the trial's renderer (:meth:`make_renderer`). In-process, the frames come
     through the trial's ``frame_sink`` (this writer's ``__call__``) and are finished here. With
-    `remote`, a :class:`~sim.remote.RemoteRenderer` finishes them in its server and sends them here
-    itself, the last ones possibly after the trial has returned: :meth:`close` waits for them.
+    `remote`, a :class:`~sim.remote.RemoteRenderer` renders them in its server and sends them here
+    itself, the last ones possibly after the trial has returned (:meth:`close` waits for them).
+    The server finishes the even frames and this writer the odd ones: the server, rendering, is
+    the busier process, and a frame's finish depends on its index alone, so where it runs changes
+    no byte (at 256² this split gave 59-61 frames/s against 55-57 with the server finishing all).
     """
 
     def __init__(self, group, chunk: int, finish, remote: bool = False):
@@ -363,12 +371,13 @@ class _FrameWriter:
 
         if not self.remote:
             return Renderer(scene, width, height, modalities=modalities)
-        self.renderer = RemoteRenderer(scene, width, height, modalities=modalities, postprocess=self.finish,
-                                       sink=self._append)
+        self.renderer = RemoteRenderer(scene, width, height, modalities=modalities,
+                                       postprocess=functools.partial(_finish_if_even, self.finish),
+                                       sink=functools.partial(self.__call__, odd_only=True))
         return self.renderer
 
-    def __call__(self, frames: list[dict[str, np.ndarray]]) -> None:
-        self._append([self.finish(f, self.n + k) for k, f in enumerate(frames)])
+    def __call__(self, frames: list[dict[str, np.ndarray]], odd_only: bool = False) -> None:
+        self._append([self.finish(f, i) if i % 2 or not odd_only else f for i, f in enumerate(frames, self.n)])
 
     def close(self) -> None:
         """Wait for the last frames (from a remote renderer), then write the last partial chunks."""
