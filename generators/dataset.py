@@ -377,6 +377,8 @@ class _FrameWriter:
         return self.renderer
 
     def __call__(self, frames: list[dict[str, np.ndarray]], odd_only: bool = False) -> None:
+        if self._abandoned:
+            return
         self._append([self.finish(f, i) if i % 2 or not odd_only else f for i, f in enumerate(frames, self.n)])
 
     def close(self) -> None:
@@ -434,8 +436,10 @@ def generate_in_turn(jobs: list[tuple[dict, dict, str]]) -> Iterable[dict]:
 
     Where the frames render in a server (see :func:`limit_threads`), an episode is committed after
     the next one's trial has run: that trial simulates while the server renders the last frames of
-    the one before, so neither process waits for the other at an episode's end. If the server dies,
-    the (at most two) episodes under way are generated once more, one by one, with a new server.
+    the one before, so neither process waits for the other at an episode's end. Two episodes are
+    so under way at a time: an error (or a kill) discards both, and a rerun generates both. If the
+    server dies, the episodes whose frames it still owed are generated once more, one by one, with
+    a new server.
     """
     from sim.remote import ServerDied, render_server
 
@@ -444,28 +448,36 @@ def generate_in_turn(jobs: list[tuple[dict, dict, str]]) -> Iterable[dict]:
     waiting = None  # (job, second step) of an episode whose last frames are rendering
     try:
         for job in [*jobs, None]:
-            started, done = None, None
+            started = done = died = None
+            lost = []  # jobs that lost frames to a dead server
             try:
-                started = _start(*job) if job is not None else None
-                done = _finish(waiting[1]) if waiting is not None else None
-            except ServerDied as e:
-                lost = [j for j in (waiting and waiting[0], job) if j is not None]
-                _close(started)
+                if job is not None:
+                    try:
+                        started = _start(*job)
+                    except ServerDied as e:
+                        lost, died = [job], e
                 if waiting is not None:
-                    waiting[1].close()
-                    waiting = None
-                print(f"stise: episodes {', '.join(j[1]['id'] for j in lost)}: {e}; generating them again",
-                      file=sys.stderr)
-                for j in lost:
-                    yield _finish(_start(*j))
-                continue
+                    before, waiting = waiting, None
+                    try:
+                        done = _finish(before[1])  # still done if its frames were all in when the server died
+                    except ServerDied as e:
+                        lost, died = [before[0], *lost], e
+                if died is not None and _pending(started):  # its trial ran, its frames died with the server
+                    _close(started)
+                    started, lost = None, [*lost, job]
             except BaseException:
                 _close(started)
                 raise
-            waiting = (job, started) if _pending(started) else None
+            if _pending(started):
+                waiting = (job, started)
             for line in (done, started):
                 if isinstance(line, dict):
                     yield line
+            if lost:
+                print(f"stise: episode(s) {', '.join(j[1]['id'] for j in lost)}: {died}; generating them again",
+                      file=sys.stderr)
+                for j in lost:
+                    yield _finish(_start(*j))
     finally:
         if waiting is not None:
             waiting[1].close()

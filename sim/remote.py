@@ -46,6 +46,7 @@ import queue
 import socket
 import subprocess
 import sys
+import collections
 import itertools
 import threading
 import traceback
@@ -178,8 +179,9 @@ class RemoteRenderer(CameraView):
         self._check(closed_ok=True)
 
     def close(self) -> None:
-        """No more snapshots; the server frees this renderer's GL resources after the work sent. Frames
-        not yet received are dropped, unless there is a sink: they go on to it (:meth:`join` waits)."""
+        """No more snapshots; the server frees this renderer's GL resources after the work sent.
+        Snapshots not yet sent (since the last :meth:`collect`) are dropped, and so are frames not yet
+        received, unless there is a sink: those go on to it (:meth:`join` waits for them)."""
         if not self._closed:
             self._closed = True
             self._states.clear()
@@ -248,8 +250,9 @@ class RenderServer:
         self._conn = Connection(parent.detach())
         self.pid = os.getpid()  # the parent's
         self.broken = False
-        self._outstanding = 0
-        self._waiting: dict[int, RemoteRenderer] = {}  # renderers with requests unanswered, by id
+        # The renderer of each unanswered request, oldest first: replies come in request order (a
+        # reply's id is None when the server could not read the request, so the order routes it).
+        self._waiting: collections.deque[RemoteRenderer] = collections.deque()
         # At exit, before multiprocessing's own clean-up (atexit does not run in pool workers); a
         # static callback, so that a server given up on can be freed before then.
         self._finalizer = util.Finalize(self, RenderServer._stop_process, args=(self._proc, self._conn, self.pid),
@@ -262,21 +265,20 @@ class RenderServer:
 
     def request(self, client: RemoteRenderer, msg: tuple) -> None:
         """Send `client`'s request (``(kind, ...)``) once fewer than :attr:`IN_FLIGHT` are unanswered."""
-        while self._outstanding >= self.IN_FLIGHT:
+        while len(self._waiting) >= self.IN_FLIGHT:
             self._reply()
         self._send((msg[0], client.id, *msg[1:]))
-        self._outstanding += 1
         client.outstanding += 1
-        self._waiting[client.id] = client
+        self._waiting.append(client)
 
     def poll(self) -> None:
         """Take the replies that have arrived, without waiting."""
-        while self._outstanding and not self.broken and self._conn.poll():
+        while self._waiting and not self.broken and self._conn.poll():
             self._reply()
 
     def wait(self, client: RemoteRenderer | None = None) -> None:
         """Take replies until `client`'s requests (default: every request) are answered."""
-        while client.outstanding if client is not None else self._outstanding:
+        while client.outstanding if client is not None else self._waiting:
             self._reply()
 
     def shutdown(self) -> None:
@@ -320,19 +322,18 @@ class RenderServer:
         except BaseException:
             self.shutdown()
             raise
-        self._outstanding -= 1
-        client = self._waiting[rid]
+        client = self._waiting.popleft()
         client.outstanding -= 1
-        if not client.outstanding:
-            del self._waiting[rid]
+        if rid is not None and rid != client.id:  # cannot happen unless the stream is corrupt
+            self.shutdown()
+            raise RuntimeError(f"render server replied for renderer {rid}, expected {client.id}: stopped")
         client._receive(error, frames)
 
     def _died(self):
         code = self._proc.poll()
         died = ServerDied(f"the render server process exited (code {code if code is not None else self._proc.returncode}); "
                           f"the next RemoteRenderer starts a new one")
-        self._outstanding = 0
-        for client in self._waiting.values():  # their frames will not come
+        for client in self._waiting:  # their frames will not come
             client.outstanding = 0
             client._failed = client._failed or died
         self._waiting.clear()

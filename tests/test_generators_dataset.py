@@ -251,9 +251,9 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
 def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if_the_server_dies(tmp_path, monkeypatch):
     """With a render server, a one-worker run starts episode k+1's trial before it commits episode
     k (whose last frames render meanwhile), and writes what episode-by-episode in-process
-    generation writes. A server killed during a trial costs the episodes under way: they are
-    generated again (the same arrays); killed on that try too, the run fails and leaves no
-    partial episode."""
+    generation writes. A server killed during a trial costs the episodes it still owed frames
+    (that one, and the one before if its last frames had not all come): they are generated again
+    (the same arrays); killed on that try too, the run fails and leaves no partial episode."""
     from generators import dataset, suture
     from generators import nuisance as nz
     from sim.remote import render_server
@@ -270,7 +270,10 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
 
     def assert_same_episodes(a, b):
         assert committed(a) == committed(b) == [p.id for p in plans]
-        for eid in committed(a):
+        assert_same_episodes_of(a, b, committed(a))
+
+    def assert_same_episodes_of(a, b, ids):
+        for eid in ids:
             za, zb = (zarr.open_group(str(out / "episodes" / eid / "data.zarr"), mode="r") for out in (a, b))
             assert sorted(za.array_keys()) == sorted(zb.array_keys())
             for key in za.array_keys():
@@ -303,15 +306,66 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
             return on_frame(scene, values, seed, index)
         return on
 
-    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed]))  # episode 0 is waiting then
+    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed]))  # episode 0 is waiting then (or done)
     lines = list(dataset.generate_in_turn(jobs(tmp_path / "again")))
     assert len(kills) == 1 and sorted(lines, key=lambda l: l["id"]) == reference
     assert_same_episodes(tmp_path / "ref", tmp_path / "again")
     kills.clear()
-    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed, plans[0].seed]))  # and episode 0's second try
+    monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed, plans[1].seed]))  # and episode 1's second try
     with pytest.raises(RuntimeError, match="render server process exited"):
         list(dataset.generate_in_turn(jobs(tmp_path / "failed")))
-    assert len(kills) == 2 and list((tmp_path / "failed" / "episodes").iterdir()) == []
+    left = sorted(d.name for d in (tmp_path / "failed" / "episodes").iterdir())
+    assert len(kills) == 2 and left in ([], [plans[0].id])  # episode 0, where done, is whole
+    assert_same_episodes_of(tmp_path / "ref", tmp_path / "failed", left)
+
+
+@pytest.mark.parametrize("deaths, redone", [
+    ((), []),
+    ((("start", "b", 1),), ["b"]),  # b's trial died; a's frames were all in: a is committed
+    ((("start", "b", 1), ("finish", "a", 1)), ["a", "b"]),  # ... and a still owed frames
+    ((("finish", "a", 1),), ["a", "b"]),  # a's last frames died after b's trial ran: b's did too
+])
+def test_the_one_worker_loop_redoes_exactly_the_episodes_a_dead_server_owed(monkeypatch, deaths, redone):
+    """generate_in_turn's bookkeeping, with scripted server deaths: each episode is yielded once,
+    the episodes that lost frames are generated once more (oldest first), and every step begun is
+    finished or closed."""
+    from generators import dataset
+    from sim.remote import ServerDied
+
+    log, tries = [], {}
+
+    def start(spec, plan, out):
+        eid = plan["id"]
+        n = tries[eid] = tries.get(eid, 0) + 1
+        log.append(("start", eid, n))
+        if ("start", eid, n) in deaths:
+            raise ServerDied("died")
+
+        def second_step():
+            try:
+                yield
+            except GeneratorExit:
+                log.append(("closed", eid, n))
+                raise
+            log.append(("finish", eid, n))
+            if ("finish", eid, n) in deaths:
+                raise ServerDied("died")
+            return {"id": eid}
+
+        steps = second_step()
+        next(steps)
+        return steps
+
+    monkeypatch.setattr(dataset, "_start", start)
+    jobs = [({"image": {"modalities": []}}, {"id": eid}, "out") for eid in "abc"]
+    lines = [line["id"] for line in dataset.generate_in_turn(jobs)]
+    assert sorted(lines) == ["a", "b", "c"]
+    assert [eid for eid, n in tries.items() for _ in range(n - 1)] == redone
+    begun = {(eid, n) for kind, eid, n in log if kind == "start" and (kind, eid, n) not in deaths}
+    assert begun == {(eid, n) for kind, eid, n in log if kind in ("finish", "closed")}
+    if not deaths:  # the overlap itself: each episode finishes after the next one's trial
+        assert log == [("start", "a", 1), ("start", "b", 1), ("finish", "a", 1), ("start", "c", 1),
+                       ("finish", "b", 1), ("finish", "c", 1)]
 
 
 def test_worker_thread_caps_leave_user_settings_alone():

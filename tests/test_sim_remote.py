@@ -74,6 +74,28 @@ def test_an_error_in_the_server_is_raised_here_and_the_server_goes_on():
     before.close()
 
 
+def test_a_request_the_server_cannot_read_fails_its_renderer_only(monkeypatch):
+    """A postprocess from this process's ``__main__`` pickles here but not in the server (whose
+    ``__main__`` is another script): the server cannot read the request, so its reply names no
+    renderer; it still reaches the renderer that sent it, in request order."""
+    import __main__
+
+    def tag(frame, index):
+        return frame
+
+    tag.__module__ = "__main__"
+    tag.__qualname__ = tag.__name__ = "_stise_unreadable_in_the_server"
+    monkeypatch.setattr(__main__, tag.__name__, tag, raising=False)
+    scene = SurgicalScene()
+    with RemoteRenderer(scene, 32, 32) as other:
+        other.snapshot()
+        with RemoteRenderer(scene, 32, 32, postprocess=tag) as bad:
+            bad.snapshot()
+            with pytest.raises(RuntimeError, match="render server: AttributeError: .*_stise_unreadable_in_the_server"):
+                bad.collect()
+        assert len(other.collect()) == 1 and other.render()["rgb"].shape == (32, 32, 3)
+
+
 def test_renderers_sharing_a_server_interleave_and_each_gets_its_own_frames():
     """Two scenes moving apart, their snapshots interleaved on one server (the second renderer made
     while the first has work in flight): each renderer's frames are its own scene's, as a local
