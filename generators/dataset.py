@@ -393,8 +393,6 @@ class _FrameWriter:
         self.buffers.clear()
 
     def _append(self, frames: list[dict[str, np.ndarray]]) -> None:
-        if self._abandoned:
-            return
         for f in frames:
             for key, img in f.items():
                 self.buffers.setdefault(key, []).append(img)

@@ -40,18 +40,18 @@ Examples
 
 from __future__ import annotations
 
+import collections
+import itertools
 import os
 import pickle
 import queue
 import socket
 import subprocess
 import sys
-import collections
-import itertools
 import threading
 import traceback
-from multiprocessing import util
 from collections.abc import Callable
+from multiprocessing import util
 from multiprocessing.connection import Connection
 from types import SimpleNamespace
 
