@@ -417,15 +417,10 @@ def generate_episode(spec_dict: dict, plan_dict: dict, out_dir: str) -> dict:
 
     Runs in worker processes: takes and returns plain data only. If the render server (see
     :func:`limit_threads`) dies during the episode, the episode is generated once more, with a new
-    server; the arrays are the same.
+    server; the arrays are the same (:func:`generate_in_turn` of this one episode).
     """
-    from sim.remote import ServerDied
-
-    try:
-        return _finish(_start(spec_dict, plan_dict, out_dir))
-    except ServerDied as e:  # once: the next try starts a new server, and gives the same arrays
-        print(f"stise: episode {plan_dict['id']}: {e}; generating it again", file=sys.stderr)
-        return _finish(_start(spec_dict, plan_dict, out_dir))
+    (line,) = generate_in_turn([(spec_dict, plan_dict, out_dir)])
+    return line
 
 
 def generate_in_turn(jobs: list[tuple[dict, dict, str]]) -> Iterable[dict]:

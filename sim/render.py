@@ -58,24 +58,6 @@ def geom_classes(scene: SurgicalScene) -> np.ndarray:
     return out
 
 
-def camera_K(scene: SurgicalScene, width: int, height: int) -> np.ndarray:
-    """Pinhole intrinsics (3, 3) of the scene's endoscope camera for `width` x `height` images, pixels."""
-    fovy = np.deg2rad(scene.model.cam_fovy[scene.camera_id])
-    f = 0.5 * height / np.tan(0.5 * fovy)
-    return np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
-
-
-def camera_T_world(scene: SurgicalScene) -> np.ndarray:
-    """World -> camera transform (4, 4) of the scene's endoscope camera, OpenCV axes, at the data's
-    current state."""
-    d, cid = scene.data, scene.camera_id
-    R_wc = d.cam_xmat[cid].reshape(3, 3) @ _MJ_TO_CV   # camera axes in world (columns)
-    T = np.eye(4)
-    T[:3, :3] = R_wc.T
-    T[:3, 3] = -R_wc.T @ d.cam_xpos[cid]
-    return T
-
-
 _GL = threading.local()  # .contexts {(width, height): GLContext} of this thread, .pid their process
 _FORKED: list[dict] = []
 _OFFSAMPLES_LOCK = threading.Lock()  # held while a model's offsamples is read for, or set for, a context
@@ -118,11 +100,18 @@ class CameraView:
 
     def camera_K(self) -> np.ndarray:
         """Pinhole intrinsics (3, 3), pixels; fx = fy (MuJoCo renders square pixels)."""
-        return camera_K(self.scene, self.width, self.height)
+        fovy = np.deg2rad(self.scene.model.cam_fovy[self.scene.camera_id])
+        f = 0.5 * self.height / np.tan(0.5 * fovy)
+        return np.array([[f, 0.0, (self.width - 1) / 2], [0.0, f, (self.height - 1) / 2], [0.0, 0.0, 1.0]])
 
     def camera_T_world(self) -> np.ndarray:
         """World -> camera transform (4, 4), OpenCV axes, at the data's current state."""
-        return camera_T_world(self.scene)
+        d, cid = self.scene.data, self.scene.camera_id
+        R_wc = d.cam_xmat[cid].reshape(3, 3) @ _MJ_TO_CV   # camera axes in world (columns)
+        T = np.eye(4)
+        T[:3, :3] = R_wc.T
+        T[:3, 3] = -R_wc.T @ d.cam_xpos[cid]
+        return T
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project world points (N, 3) to pixels (N, 2); also returns camera-frame depth z (N,)."""
