@@ -45,7 +45,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from generators import nuisance as nz  # noqa: E402
-from generators.dataset import DatasetSpec, EpisodePlan, episode_setup, load_spec, plan_episodes  # noqa: E402
+from generators.episode import episode_setup  # noqa: E402
+from generators.spec import DatasetSpec, EpisodePlan, load_spec, plan_episodes  # noqa: E402
 from generators.suture import run_trial  # noqa: E402
 
 SPEC = {"name": "bench", "seed": 3,

@@ -60,7 +60,8 @@ def _measure(trials, out: Path, *, cached: bool, cycles: int) -> dict:
 
 
 def run(cycles: int = 3) -> dict:
-    from generators.dataset import load_spec, write_dataset
+    from generators.dataset import write_dataset
+    from generators.spec import load_spec
     from stisenet.data import open_dataset
 
     tmp = Path(tempfile.mkdtemp(prefix="stise-train-bench-"))

@@ -294,7 +294,7 @@ class _Episode:
 
 
 def _open_dataset(data: Path) -> tuple[dict, list[_Episode]]:
-    from generators.dataset import read_header
+    from generators.format import read_header
 
     header = read_header(data, ExportError)
     columns = header.get("kinematics_columns", [])

@@ -18,7 +18,8 @@ import json
 import os
 from pathlib import Path
 
-from generators.dataset import DatasetSpec, SpecError, write_dataset
+from generators.dataset import write_dataset
+from generators.spec import DatasetSpec, SpecError
 
 
 def _label(value) -> str:

@@ -38,7 +38,8 @@ def _add_generate(sub) -> None:
 
 
 def _generate(args) -> int:
-    from generators.dataset import load_spec, write_dataset
+    from generators.dataset import write_dataset
+    from generators.spec import load_spec
 
     overrides: dict = {}
     if args.seed is not None:
@@ -71,7 +72,8 @@ def _add_preview(sub) -> None:
 
 
 def _preview(args) -> int:
-    from generators.dataset import load_spec, write_dataset
+    from generators.dataset import write_dataset
+    from generators.spec import load_spec
     from generators.preview import image_strip, video
     from stisenet.data import open_dataset
 
@@ -114,7 +116,7 @@ def _add_sweep(sub) -> None:
 
 
 def _sweep(args) -> int:
-    from generators.dataset import load_spec
+    from generators.spec import load_spec
     from generators.sweep import run_sweep
 
     if args.config is None and args.preset is None:

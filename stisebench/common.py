@@ -13,7 +13,7 @@ class CliError(Exception):
 def load_config(path: str | None) -> dict:
     if path is None:
         return {}
-    from generators.dataset import read_json
+    from generators.format import read_json
 
     d = read_json(path, CliError, "config file")
     if not isinstance(d, dict):

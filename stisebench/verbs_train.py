@@ -437,7 +437,7 @@ def _check_unet_shapes(info: dict, model) -> None:
 
 
 def _read_clusters(path: Path, train_trials) -> dict[str, int]:
-    from generators.dataset import read_json
+    from generators.format import read_json
 
     d = read_json(path, CliError, "--clusters")
     if isinstance(d, dict) and isinstance(d.get("labels"), dict):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from generators.dataset import read_header  # the dataset format's owner checks its header
+from generators.format import read_header  # the dataset format's owner checks its header
 from stisenet.trial import Trial
 
 

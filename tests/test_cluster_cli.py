@@ -24,7 +24,8 @@ SUTURING = SAMPLE / "Suturing"
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from generators.dataset import load_spec, write_dataset
+    from generators.dataset import write_dataset
+    from generators.spec import load_spec
 
     spec = load_spec(preset="tiny", overrides={"trials": {"per_combination": 3, "n_throws": 2},
                                                "image": {"width": 16, "height": 16, "modalities": ["mask"]}})

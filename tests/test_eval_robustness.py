@@ -32,7 +32,7 @@ LEVELS = ["nominal", "0.5", "1.5"]
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     """Folder with a sweep and two trained runs: (root, sweep, {name: run folder})."""
-    from generators.dataset import load_spec
+    from generators.spec import load_spec
     from generators.sweep import run_sweep
 
     root = tmp_path_factory.mktemp("robustness")

@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from generators.dataset import load_spec, write_dataset
+from generators.dataset import write_dataset
+from generators.spec import load_spec
 from stisebench.cli import main
 from stisebench.verbs_finetune import head_map
 from stisenet.train import load_checkpoint

@@ -13,7 +13,10 @@ import numpy as np
 import pytest
 import zarr
 
-from generators.dataset import SCHEMA, load_spec, plan_episodes, write_dataset
+from generators.dataset import write_dataset
+from generators.executors import ExecutionPlan, generate_episode, generate_in_turn
+from generators.format import SCHEMA
+from generators.spec import load_spec, plan_episodes
 from stisebench.cli import main
 from stisenet.data import DatasetError, open_dataset
 
@@ -212,7 +215,6 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
     process while the trial simulates: the same arrays as inline. The server dying mid-episode has
     the episode generated again with a new server (the same arrays); dying on that try too fails
     the episode, which leaves no files behind."""
-    from generators import dataset
     from generators import nuisance as nz
     from sim.remote import render_server
 
@@ -220,8 +222,7 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
     plan = plan_episodes(spec)[0]
     assert plan.nuisance["camera.motion"] != [0, 0]
     for budget in (1, 2):
-        monkeypatch.setattr(dataset, "_THREADS", budget)
-        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / f"b{budget}"))
+        generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / f"b{budget}"), ExecutionPlan(budget))
     a, b = (zarr.open_group(str(tmp_path / f"b{k}" / "episodes" / plan.id / "data.zarr"), mode="r") for k in (1, 2))
     assert sorted(a.array_keys()) == sorted(b.array_keys())
     for key in a.array_keys():
@@ -238,13 +239,13 @@ def test_rendering_in_a_server_beside_the_trial_writes_what_inline_rendering_wri
         return on
 
     monkeypatch.setattr(nz, "on_frame", killing(1))
-    dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "again"))
+    generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "again"), ExecutionPlan(2))
     c = zarr.open_group(str(tmp_path / "again" / "episodes" / plan.id / "data.zarr"), mode="r")
     assert len(kills) == 1 and c["rgb"][:].tobytes() == a["rgb"][:].tobytes()
     kills.clear()
     monkeypatch.setattr(nz, "on_frame", killing(2))
     with pytest.raises(RuntimeError, match="render server process exited"):
-        dataset.generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"))
+        generate_episode(spec.to_dict(), dataclasses.asdict(plan), str(tmp_path / "failed"), ExecutionPlan(2))
     assert len(kills) == 2 and list((tmp_path / "failed" / "episodes").iterdir()) == []
 
 
@@ -254,8 +255,8 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
     generation writes. A server killed during a trial costs the episodes it still owed frames
     (that one, and the one before if its last frames had not all come): they are generated again
     (the same arrays); killed on that try too, the run fails and leaves no partial episode."""
-    from generators import dataset, suture
     from generators import nuisance as nz
+    from generators import suture
     from sim.remote import render_server
 
     spec = load_spec(preset="tiny", overrides={"nuisance": {"*": "random"}})
@@ -279,10 +280,9 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
             for key in za.array_keys():
                 assert za[key][:].tobytes() == zb[key][:].tobytes(), (eid, key)
 
-    monkeypatch.setattr(dataset, "_THREADS", 1)  # the reference: in-process, one episode at a time
-    reference = [dataset.generate_episode(*job) for job in jobs(tmp_path / "ref")]
+    # the reference: in-process, one episode at a time
+    reference = [generate_episode(*job, ExecutionPlan(1)) for job in jobs(tmp_path / "ref")]
 
-    monkeypatch.setattr(dataset, "_THREADS", 2)
     run_trial, seen = suture.run_trial, []
 
     def watched(task, seed, **kw):  # at each trial's start: the episodes committed by then
@@ -290,7 +290,7 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
         return run_trial(task, seed, **kw)
 
     monkeypatch.setattr(suture, "run_trial", watched)
-    lines = list(dataset.generate_in_turn(jobs(tmp_path / "overlap")))
+    lines = list(generate_in_turn(jobs(tmp_path / "overlap"), ExecutionPlan(2)))
     monkeypatch.setattr(suture, "run_trial", run_trial)
     assert seen == [[], [], [plans[0].id]]
     assert sorted(l["id"] for l in lines) == [p.id for p in plans] and lines == reference
@@ -307,13 +307,13 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
         return on
 
     monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed]))  # episode 0 is waiting then (or done)
-    lines = list(dataset.generate_in_turn(jobs(tmp_path / "again")))
+    lines = list(generate_in_turn(jobs(tmp_path / "again"), ExecutionPlan(2)))
     assert len(kills) == 1 and sorted(lines, key=lambda l: l["id"]) == reference
     assert_same_episodes(tmp_path / "ref", tmp_path / "again")
     kills.clear()
     monkeypatch.setattr(nz, "on_frame", killing([plans[1].seed, plans[1].seed]))  # and episode 1's second try
     with pytest.raises(RuntimeError, match="render server process exited"):
-        list(dataset.generate_in_turn(jobs(tmp_path / "failed")))
+        list(generate_in_turn(jobs(tmp_path / "failed"), ExecutionPlan(2)))
     left = sorted(d.name for d in (tmp_path / "failed" / "episodes").iterdir())
     assert len(kills) == 2 and left in ([], [plans[0].id])  # episode 0, where done, is whole
     assert_same_episodes_of(tmp_path / "ref", tmp_path / "failed", left)
@@ -327,38 +327,45 @@ def test_one_worker_commits_each_episode_after_the_next_trial_and_redoes_both_if
 ])
 def test_the_one_worker_loop_redoes_exactly_the_episodes_a_dead_server_owed(monkeypatch, deaths, redone):
     """generate_in_turn's bookkeeping, with scripted server deaths: each episode is yielded once,
-    the episodes that lost frames are generated once more (oldest first), and every step begun is
-    finished or closed."""
-    from generators import dataset
+    the episodes that lost frames are generated once more (oldest first), and every episode begun
+    is committed or discarded."""
+    from generators import executors
+    from generators.episode import State
     from sim.remote import ServerDied
 
     log, tries = [], {}
 
-    def start(spec, plan, out):
-        eid = plan["id"]
-        n = tries[eid] = tries.get(eid, 0) + 1
-        log.append(("start", eid, n))
-        if ("start", eid, n) in deaths:
-            raise ServerDied("died")
+    class ScriptedEpisode:  # an Episode whose frames render on, whose server dies where `deaths` says
+        renders_on = True
 
-        def second_step():
-            try:
-                yield
-            except GeneratorExit:
-                log.append(("closed", eid, n))
-                raise
-            log.append(("finish", eid, n))
-            if ("finish", eid, n) in deaths:
+        def __init__(self, job, remote):
+            self.job, self.id, self.state, self.line = job, job[1]["id"], State.NEW, None
+
+        def start(self):
+            n = self.n = tries[self.id] = tries.get(self.id, 0) + 1
+            log.append(("start", self.id, n))
+            if ("start", self.id, n) in deaths:
+                self.state = State.DISCARDED
                 raise ServerDied("died")
-            return {"id": eid}
+            self.state = State.RENDERED
 
-        steps = second_step()
-        next(steps)
-        return steps
+        def commit(self):
+            log.append(("finish", self.id, self.n))
+            if ("finish", self.id, self.n) in deaths:
+                self.state = State.DISCARDED
+                raise ServerDied("died")
+            self.state, self.line = State.DONE, {"id": self.id}
+            return self.line
 
-    monkeypatch.setattr(dataset, "_start", start)
+        def discard(self):
+            if self.state is State.RENDERED:
+                log.append(("closed", self.id, self.n))
+            if self.state is not State.DONE:
+                self.state = State.DISCARDED
+
+    monkeypatch.setattr(executors, "Episode", ScriptedEpisode)
     jobs = [({"image": {"modalities": []}}, {"id": eid}, "out") for eid in "abc"]
-    lines = [line["id"] for line in dataset.generate_in_turn(jobs)]
+    lines = [line["id"] for line in generate_in_turn(jobs, ExecutionPlan(2))]
     assert sorted(lines) == ["a", "b", "c"]
     assert [eid for eid, n in tries.items() for _ in range(n - 1)] == redone
     begun = {(eid, n) for kind, eid, n in log if kind == "start" and (kind, eid, n) not in deaths}
@@ -369,7 +376,7 @@ def test_the_one_worker_loop_redoes_exactly_the_episodes_a_dead_server_owed(monk
 
 
 def test_worker_thread_caps_leave_user_settings_alone():
-    code = ("import os, cv2; from generators.dataset import limit_threads; limit_threads(1); "
+    code = ("import os, cv2; from generators.executors import limit_threads; limit_threads(1); "
             "print(os.environ['LP_NUM_THREADS'], cv2.getNumThreads())")
     env = {k: v for k, v in os.environ.items() if k not in ("LP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True, check=True)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from generators.dataset import SpecError, load_spec
+from generators.spec import SpecError, load_spec
 from generators.sweep import load_sweep, run_sweep
 from stisebench.cli import main
 from stisenet.data import open_dataset

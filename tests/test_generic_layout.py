@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from generators.dataset import load_spec, write_dataset
+from generators.dataset import write_dataset
+from generators.spec import load_spec
 from stisenet.data import open_dataset
 from stisenet.generic import GenericFormatError, read_generic, write_generic
 

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from generators.dataset import load_spec, write_dataset
+from generators.dataset import write_dataset
+from generators.spec import load_spec
 from generators.jigsaws_export import (JIGSAWS_COLUMNS, PSM_COLUMNS, ExportError, TeleopMapping, export_jigsaws,
                                        gesture_segments, hold_index, resample_psm, skill_level, user_letters)
 from generators.states import state_id, to_jigsaws

@@ -39,7 +39,8 @@ CONFIG = {"batch_size": 8, "stride": 2, "model": MODEL,
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    from generators.dataset import load_spec, write_dataset
+    from generators.dataset import write_dataset
+    from generators.spec import load_spec
 
     spec = load_spec(preset="tiny", overrides={
         "trials": {"per_combination": 2}, "image": {"width": 32, "height": 32, "modalities": ["rgb", "mask"]},
