@@ -1,6 +1,7 @@
 """Dataset generation: format, reader, determinism, kill-and-resume, Ray, bad input."""
 
 import dataclasses
+import hashlib
 import json
 import os
 import signal
@@ -95,6 +96,24 @@ def test_tooltips_project_onto_their_masks_in_stored_episodes(tiny):
                     checked += 1
                     hits += bool(np.any(mask[t, v - 3:v + 4, u - 3:u + 4] == cls))
     assert checked > 20 and hits / checked > 0.9  # the rest are occluded (e.g. behind the other tool)
+
+
+#: sha256 of the tiny preset's arrays that do not depend on the GL driver (every episode, in id
+#: order; rendered pixels are left out). A change means the same spec gives other arrays: bump
+#: generators.format.GENERATOR_VERSION, then update this digest.
+TINY_NON_IMAGE_DIGEST = "8cab988aa8eef47c237d20ae3c9038643071608d3cbe4e4f3f7bcea35b9ee01a"
+
+
+def test_the_tiny_presets_non_image_arrays_are_pinned(tiny):
+    ds = open_dataset(tiny)
+    h = hashlib.sha256()
+    for eid in ds.ids:
+        g = ds.arrays(eid)
+        for key in ("kinematics", "state", "events", "time", "camera_K", "camera_T_world", "needle_pose"):
+            a = g[key][:]
+            h.update(f"{eid}/{key}/{a.dtype}/{a.shape}".encode())
+            h.update(a.tobytes())
+    assert h.hexdigest() == TINY_NON_IMAGE_DIGEST
 
 
 def test_same_spec_same_arrays(tiny, tmp_path):
