@@ -15,6 +15,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
 
+from stisebench import __version__  # noqa: E402
 from stisebench.common import CliError, parse_list, write_resolved  # noqa: E402
 
 
@@ -185,7 +186,7 @@ def _verbs():
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="stise", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--version", action="version", version="stise 0.1.0")
+    ap.add_argument("--version", action="version", version=f"stise {__version__}")
     sub = ap.add_subparsers(dest="verb", required=True, metavar="VERB")
     for add in _verbs():
         add(sub)
