@@ -30,12 +30,13 @@ BATCH = 16
 
 
 def _measure(trials, out: Path, *, cached: bool, cycles: int) -> dict:
-    from stisenet.train import TrainConfig, _ProcessGroup, _to_device, _Trainer
+    from stisenet.distributed import ProcessGroup
+    from stisenet.train import TrainConfig, _to_device, _Trainer
 
     config = TrainConfig.from_dict({"model": MODEL, "batch_size": BATCH, "stride": 2, "freeze_vis_trunk": cached,
                                     "ckpt_every": 10**6})
     t0 = time.perf_counter()
-    trainer = _Trainer(config, trials, [], out, _ProcessGroup.from_env("cpu"), progress=False)
+    trainer = _Trainer(config, trials, [], out, ProcessGroup.from_env("cpu"), progress=False)
     trainer._restore(resume=False)
     setup = time.perf_counter() - t0
     cycle = config.model.p1_steps + config.model.p2_steps

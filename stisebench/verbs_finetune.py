@@ -18,19 +18,17 @@ it.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 from stisebench.common import CliError, load_config
 
 
 def add_finetune(sub) -> None:
-    from stisebench.verbs_train import _add_train_arguments
+    from stisebench.verbs_train import add_train_arguments
 
     p = sub.add_parser("finetune", help="fine-tune a (sim-)pretrained run on other data, e.g. JIGSAWS",
                        description=__doc__.split("\n\n")[2].replace("``", ""))
-    _add_train_arguments(p)
+    add_train_arguments(p)
     p.add_argument("--pretrained", required=True, metavar="RUN", help="the pretrained training run")
     p.add_argument("--head", choices=["map", "reinit", "keep"], default="map",
                    help="read-out initialisation when the state vocabularies differ (default map)")
@@ -86,11 +84,4 @@ def run_finetune(args) -> int:
               "freeze": [m.strip() for m in (args.freeze or "").split(",") if m.strip()]}
     if args.causal is None:
         args.causal = model["causal"]
-    fd, tmp = tempfile.mkstemp(suffix=".json", prefix="stise-finetune-")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(config, f)
-        args.config = tmp
-        return run_train(args)
-    finally:
-        os.unlink(tmp)
+    return run_train(args, config=config)

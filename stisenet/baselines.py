@@ -18,8 +18,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from stisenet.config import StiseNetConfig
+from stisenet.variants import BASELINES
 
-BASELINES = ("lstm", "tcn")
 
 
 class KinematicsLSTM(nn.Module):

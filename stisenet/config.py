@@ -6,12 +6,12 @@ give the sizes of e1/e2, M, D, the visual trunk, the loss weights or the learnin
 defaults here for those are ours (see the field comments).
 """
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
+
+from generators.fileio import strict_from_dict
+from stisenet.variants import BASELINES, VARIANTS
 
 MODALITIES = ("vis", "kin", "evt")
-# full model / nuisance only (no D) / non-adversarial (no P2) / kinematics-only baselines (stisenet.baselines)
-VARIANTS = ("stisenet", "no", "na", "lstm", "tcn")
-ADVERSARIAL = ("stisenet", "no")  # the variants with a P2 side
 
 
 @dataclass
@@ -75,7 +75,7 @@ class StiseNetConfig:
             _fail("in_channels", f"is {self.in_channels!r}", "use 4 (RGB + mask) or 3 (RGB only)")
         if self.variant not in VARIANTS:
             _fail("variant", f"is {self.variant!r}", f"use one of {VARIANTS}")
-        if self.variant in ("lstm", "tcn") and self.modalities != ("kin",):
+        if self.variant in BASELINES and self.modalities != ("kin",):
             _fail("modalities", f"is {self.modalities!r} with the {self.variant} baseline", "use ('kin',)")
         if not isinstance(self.causal, bool):
             _fail("causal", f"is {self.causal!r}", "use True (forward-only) or False (bidirectional)")
@@ -112,12 +112,7 @@ class StiseNetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "StiseNetConfig":
         """Build a config from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ValueError(f"StiseNetConfig got unknown field(s) {unknown}; "
-                             f"remove them (known fields: {', '.join(known)})")
-        return cls(**d)
+        return strict_from_dict(cls, d, "StiseNetConfig")
 
 
 def _is_number(value) -> bool:

@@ -19,7 +19,8 @@ would reward extractors that make H trivial to rebuild instead of informative.
 import torch
 import torch.nn.functional as F
 
-from stisenet.config import ADVERSARIAL, StiseNetConfig
+from stisenet.config import StiseNetConfig
+from stisenet.variants import ADVERSARIAL
 
 
 def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -49,176 +49,40 @@ vision affordable on a CPU. The saved model is a plain StiseNet: at inference it
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import itertools
 import json
 import math
-import os
 import random
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm.auto import tqdm
 
+from generators.fileio import atomic_write, atomic_write_text
 from stisenet.config import StiseNetConfig
+from stisenet.distributed import DistributedStiseNet, ProcessGroup
 from stisenet.losses import masked_cross_entropy
 from stisenet.model import StiseNet
+from stisenet.runconfig import FORMAT_VERSION, OPERATIONAL_FIELDS, ResolvedRun, TrainConfig, check_same_run
 from stisenet.schedule import ScheduledAdversarialOptimizer
 from stisenet.trial import Trial
 from stisenet.unet import PAPER_CLASSES, UNet
-from stisenet.windows import (
-    KIN_SOURCES,
-    InputSpec,
-    WindowDataset,
-    compute_visual_features,
-    technique_ids,
-    technique_vocabulary,
-)
+from stisenet.windows import WindowDataset, compute_visual_features
 
-__all__ = ["CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "VAL_LOG_FILE",
-           "TrainConfig", "VisualFeatureStiseNet", "load_checkpoint", "train"]
+__all__ = ["CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "OPERATIONAL_FIELDS", "VAL_LOG_FILE",
+           "TrainConfig", "VisualFeatureStiseNet", "build_model", "load_checkpoint", "train"]
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
 VAL_LOG_FILE = "val.jsonl"
 CHECKPOINT_DIR = "checkpoints"
 LAST_CHECKPOINT = "last.pt"
-FORMAT_VERSION = 1
 #: TrainConfig fields that do not change what a run computes: a resumed run may change them.
-OPERATIONAL_FIELDS = ("log_every", "val_every", "ckpt_every", "keep_checkpoints", "num_workers")
-
-
-@dataclass
-class TrainConfig:
-    """Everything that defines a training run besides its data, length and device.
-
-    The learning rate, loss weights, gradient clipping and the P1:P2 schedule are fields of
-    ``model`` (``model.lr`` ...), where :class:`~stisenet.schedule.ScheduledAdversarialOptimizer`
-    reads them; they are not repeated here. ``model.kin_dim``, ``evt_dim``, ``n_classes`` and
-    ``n_techniques`` are resolved from the training trials (the resolved config is in the run's
-    config.json); ``n_techniques`` keeps its value only when the trials carry no technique label.
-
-    Parameters
-    ----------
-    model : StiseNetConfig
-        The model.
-    batch_size : int
-        Windows per batch (per rank under DDP).
-    stride : int
-        Model frames between the starts of consecutive training windows.
-    seed : int
-        Seeds the model initialisation, the data order and the training randomness.
-    log_every : int
-        Updates between refreshes of the progress bar's losses and flushes of log.jsonl.
-    val_every : int
-        Updates between validations; 0: validate only at the end (when there are val trials).
-    ckpt_every : int
-        Updates between checkpoints (one is also written at the end).
-    keep_checkpoints : bool
-        Also keep every checkpoint as ``checkpoints/step-XXXXXXXX.pt``.
-    num_workers : int
-        DataLoader worker processes (0: load in the training process).
-    kin_source : {"psm", "all"}
-        Kinematic blocks (:func:`stisenet.windows.kinematic_features`).
-    technique_clusters : dict of str to int, optional
-        Technique label source: trial id -> cluster id (the clustering output). None: labels
-        from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
-    freeze_vis_trunk : bool
-        Keep the visual trunk fixed and train on its precomputed features (see the module notes).
-    init_from : str, optional
-        Fine-tuning: a training run folder whose final weights initialise the model (every
-        parameter of matching name and shape; the normaliser is refitted on this run's data).
-    head_map : dict of str to list of int, optional
-        With ``init_from``, how the state read-out (M's last layer, or a baseline's) is
-        initialised when the class sets differ: target class (as a string) -> source classes
-        whose weight rows are averaged; target classes not listed keep a fresh initialisation.
-        An empty dict re-initialises the whole read-out; None keeps it (same classes only).
-    freeze : list of str
-        P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
-        ``net`` ...; see ``p1_modules``).
-    unet_init : str, optional
-        Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
-        ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
-    """
-
-    model: StiseNetConfig = field(default_factory=StiseNetConfig)
-    batch_size: int = 16
-    stride: int = 5
-    seed: int = 0
-    log_every: int = 10
-    val_every: int = 0
-    ckpt_every: int = 500
-    keep_checkpoints: bool = False
-    num_workers: int = 0
-    kin_source: str = "psm"
-    technique_clusters: dict[str, int] | None = None
-    freeze_vis_trunk: bool = False
-    unet_init: str | None = None
-    init_from: str | None = None
-    head_map: dict[str, list[int]] | None = None
-    freeze: tuple[str, ...] = ()
-
-    def __post_init__(self):
-        if isinstance(self.model, Mapping):
-            self.model = StiseNetConfig.from_dict(dict(self.model))
-        for name in ("batch_size", "stride", "log_every", "ckpt_every"):
-            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
-                _fail(name, f"is {getattr(self, name)!r}", "use a positive integer")
-        for name in ("seed", "val_every", "num_workers"):
-            if not _is_int(getattr(self, name)) or getattr(self, name) < 0:
-                _fail(name, f"is {getattr(self, name)!r}", "use an integer >= 0")
-        for name in ("keep_checkpoints", "freeze_vis_trunk"):
-            if not isinstance(getattr(self, name), bool):
-                _fail(name, f"is {getattr(self, name)!r}", "use true or false")
-        if self.kin_source not in KIN_SOURCES:
-            _fail("kin_source", f"is {self.kin_source!r}", f"use one of {KIN_SOURCES}")
-        if self.technique_clusters is not None:
-            clusters = self.technique_clusters
-            if not isinstance(clusters, Mapping) or not all(
-                    isinstance(k, str) and _is_int(v) and v >= 0 for k, v in clusters.items()):
-                _fail("technique_clusters", "is not a mapping of trial id to cluster id",
-                      "use {trial_id: integer >= 0, ...}")
-            self.technique_clusters = dict(clusters)
-        self.freeze = tuple(self.freeze)
-        if self.head_map is not None:
-            if self.init_from is None:
-                _fail("head_map", "is set without init_from", "give the pretrained run in init_from")
-            if not isinstance(self.head_map, Mapping) or not all(
-                    isinstance(v, (list, tuple)) and all(_is_int(i) and i >= 0 for i in v) for v in self.head_map.values()):
-                _fail("head_map", "is not a mapping of target class to source classes", 'use {"0": [0, 3], ...}')
-            self.head_map = {str(k): [int(i) for i in v] for k, v in self.head_map.items()}
-        if (self.freeze_vis_trunk or self.unet_init is not None) and "vis" not in self.model.modalities:
-            _fail("freeze_vis_trunk" if self.freeze_vis_trunk else "unet_init", "needs 'vis' in model.modalities",
-                  "add 'vis' or drop the option")
-
-    def to_dict(self) -> dict:
-        """JSON-serialisable dict of every field (``model`` as a nested dict)."""
-        return {**dataclasses.asdict(self), "model": self.model.to_dict()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping) -> "TrainConfig":
-        """Build from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
-        known = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ValueError(f"TrainConfig got unknown field(s) {unknown}; remove them (known: {', '.join(known)})")
-        return cls(**d)
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _fail(name: str, problem: str, fix: str):
-    raise ValueError(f"TrainConfig.{name} {problem}; {fix}")
 
 
 class VisualFeatureStiseNet(StiseNet):
@@ -271,7 +135,8 @@ class VisualFeatureStiseNet(StiseNet):
 def build_model(config: StiseNetConfig) -> nn.Module:
     """The network of a config: :class:`VisualFeatureStiseNet` for StiseNet and its ablations, a
     :class:`~stisenet.baselines.Baseline` for the kinematics-only ``lstm`` and ``tcn``."""
-    from stisenet.baselines import BASELINES, Baseline
+    from stisenet.baselines import Baseline
+    from stisenet.variants import BASELINES
 
     return Baseline(config) if config.variant in BASELINES else VisualFeatureStiseNet(config)
 
@@ -355,9 +220,9 @@ def train(config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequen
     ValueError
         On bad settings or data, or when resuming a run whose resolved config differs.
     """
-    if not _is_int(max_steps) or max_steps < 0:
+    if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 0:
         raise ValueError(f"max_steps is {max_steps!r}; use an integer >= 0")
-    group = _ProcessGroup.from_env(device)
+    group = ProcessGroup.from_env(device)
     try:
         model = _Trainer(config, train_trials, list(val_trials or ()), Path(out_dir), group, progress).run(
             max_steps, resume)
@@ -383,121 +248,6 @@ def load_checkpoint(path: str | Path) -> dict:
     return checkpoint
 
 
-# ------------------------------------------------------------------ the run ----------------------
-
-@dataclass
-class _ProcessGroup:
-    """Rank, world size and device of this process; a process group when launched by torchrun."""
-
-    rank: int
-    world_size: int
-    device: torch.device
-    owns_group: bool = False
-
-    @classmethod
-    def from_env(cls, device: str | torch.device) -> "_ProcessGroup":
-        device = torch.device(device)
-        world_size = int(os.environ.get("WORLD_SIZE", "1"))
-        if world_size == 1:
-            return cls(0, 1, device)
-        if device.type == "cuda":
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-            torch.cuda.set_device(device)
-        owns = not dist.is_initialized()
-        if owns:  # env:// rendezvous: RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT
-            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        return cls(dist.get_rank(), dist.get_world_size(), device, owns)
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.world_size > 1:
-            dist.barrier()
-
-    def gather(self, obj) -> list:
-        """``obj`` of every rank, in rank order."""
-        if self.world_size == 1:
-            return [obj]
-        out = [None] * self.world_size
-        dist.all_gather_object(out, obj)
-        return out
-
-    def mean(self, report: dict) -> dict:
-        """Average the float entries of ``report`` over the ranks."""
-        if self.world_size == 1:
-            return report
-        keys = [k for k, v in report.items() if isinstance(v, float)]
-        values = torch.tensor([report[k] for k in keys], dtype=torch.float64, device=self.device)
-        dist.all_reduce(values)
-        return report | dict(zip(keys, (values / self.world_size).tolist()))
-
-    def close(self, wait: bool) -> None:
-        """Tear down a process group this object set up, after a barrier when ``wait``."""
-        if self.owns_group:
-            if wait:
-                dist.barrier()
-            dist.destroy_process_group()
-
-
-@dataclass
-class _Resolved:
-    """A run's settings once the training data has filled in the data-dependent ones."""
-
-    config: TrainConfig
-    spec: InputSpec
-    state_names: list[str]
-    event_names: list[str]
-    vocabulary: list[str] | None
-    train_ids: list[str]
-    val_ids: list[str]
-    world_size: int
-
-    @classmethod
-    def from_data(cls, config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial],
-                  world_size: int) -> "_Resolved":
-        if not train_trials:
-            raise ValueError("no training trials")
-        trials = [*train_trials, *val_trials]
-        model = config.model
-        state_names = list(train_trials[0].state_names)
-        other = [t.id for t in trials if list(t.state_names) != state_names]
-        if other:
-            raise ValueError(f"trials {other} have another state vocabulary than {train_trials[0].id!r}; "
-                             "map them to one vocabulary first")
-        event_names = []
-        if "evt" in model.modalities:
-            event_names = list(train_trials[0].event_names)
-            other = [t.id for t in trials if t.events is None or list(t.event_names) != event_names]
-            if other or not event_names:
-                raise ValueError(f"trials {other or [train_trials[0].id]} lack the events {event_names}; "
-                                 "drop 'evt' from the modalities or use trials with events")
-        spec = InputSpec.fit(model, train_trials, config.kin_source)
-        vocabulary = None
-        if config.technique_clusters is not None:
-            n_techniques = max(config.technique_clusters.values(), default=-1) + 1
-        else:
-            vocabulary = technique_vocabulary(train_trials)
-            n_techniques = len(vocabulary)
-        sizes = {"n_classes": len(state_names), "n_techniques": n_techniques or model.n_techniques}
-        if "kin" in model.modalities:
-            sizes["kin_dim"] = len(spec.kin_features)
-        if "evt" in model.modalities:
-            sizes["evt_dim"] = len(event_names)
-        resolved = dataclasses.replace(config, model=dataclasses.replace(model, **sizes))
-        return cls(resolved, spec, state_names, event_names, vocabulary, [t.id for t in train_trials],
-                   [t.id for t in val_trials], world_size)
-
-    def techniques(self, trials: Sequence[Trial]) -> list[int]:
-        return technique_ids(trials, vocabulary=self.vocabulary, clusters=self.config.technique_clusters)
-
-    def to_dict(self) -> dict:
-        return {"format_version": FORMAT_VERSION, "train": self.config.to_dict(), "inputs": self.spec.to_dict(),
-                "state_names": self.state_names, "event_names": self.event_names,
-                "technique_vocabulary": self.vocabulary,
-                "trials": {"train": self.train_ids, "val": self.val_ids}, "world_size": self.world_size}
-
 
 class _ResumableSampler(DistributedSampler):
     """``DistributedSampler`` (shuffled by ``seed + epoch``) that can start an epoch at sample ``start``."""
@@ -513,54 +263,13 @@ class _ResumableSampler(DistributedSampler):
         return self.num_samples - self.start
 
 
-class _Side(nn.Module):
-    """One side's modules (P1 or P2) as a module of their own, computing a method of the whole model.
-
-    DDP hooks the parameters of the module it wraps, and only those: wrapping a side makes DDP
-    wait for exactly the gradients that side's update produces.
-    """
-
-    def __init__(self, modules: Sequence[nn.Module], compute):
-        super().__init__()
-        self.parts = nn.ModuleList(modules)
-        self.compute = compute  # a bound method of the model; the parameters it trains are those of self.parts
-
-    def forward(self, *args):
-        return self.compute(*args)
-
-
-class _DistributedStiseNet(nn.Module):
-    """What ScheduledAdversarialOptimizer sees under DDP: the P1 pass and the P2 pass, each through its own DDP."""
-
-    def __init__(self, model: VisualFeatureStiseNet, device: torch.device):
-        super().__init__()
-        device_ids = [device] if device.type == "cuda" else None
-        self.module = model
-        self.config = model.config
-        self.p1 = DistributedDataParallel(_Side(list(model.p1_modules().values()), model.forward), device_ids)
-        p2 = list(model.p2_modules().values())
-        self.p2 = DistributedDataParallel(_Side(p2, model.adversaries), device_ids) if p2 else None
-
-    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return self.p1(batch)
-
-    def adversaries(self, e1: torch.Tensor, e2: torch.Tensor) -> dict[str, torch.Tensor]:
-        return self.p2(e1, e2)
-
-    def p1_parameters(self) -> list[nn.Parameter]:
-        return self.module.p1_parameters()
-
-    def p2_parameters(self) -> list[nn.Parameter]:
-        return self.module.p2_parameters()
-
-
 class _Trainer:
     """One call of :func:`train`: set-up, the update loop, logs and checkpoints."""
 
     def __init__(self, config: TrainConfig, train_trials: Sequence[Trial], val_trials: list[Trial], out: Path,
-                 group: _ProcessGroup, progress: bool):
+                 group: ProcessGroup, progress: bool):
         self.group, self.out, self.progress = group, out, progress
-        self.resolved = _Resolved.from_data(config, train_trials, val_trials, group.world_size)
+        self.resolved = ResolvedRun.from_data(config, train_trials, val_trials, group.world_size)
         self.config = cfg = self.resolved.config
         self.device = group.device
 
@@ -595,7 +304,7 @@ class _Trainer:
             # torch RNG, so each validation would shift the training randomness (dropout, random targets)
             self.val_loader = DataLoader(val_set, cfg.batch_size, num_workers=cfg.num_workers, pin_memory=pin,
                                          generator=torch.Generator().manual_seed(0))
-        stepper = self.model if group.world_size == 1 else _DistributedStiseNet(self.model, self.device)
+        stepper = self.model if group.world_size == 1 else DistributedStiseNet(self.model, self.device)
         self.optimizer = ScheduledAdversarialOptimizer(stepper)
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -685,21 +394,14 @@ class _Trainer:
 
     def _check_same_run(self) -> None:
         """Raise unless the folder's run has this run's config (operational fields aside)."""
-        def identity(run: dict) -> dict:
-            return run | {"train": {k: v for k, v in run["train"].items() if k not in OPERATIONAL_FIELDS}}
-
-        stored = identity(json.loads((self.out / CONFIG_FILE).read_text()))
-        current = identity(json.loads(json.dumps(self.resolved.to_dict())))
-        if stored != current:
-            differ = sorted(k for k in stored.keys() | current.keys() if stored.get(k) != current.get(k))
-            raise ValueError(f"{self.out} holds a run with another config (differs in {differ}); "
-                             "use another out_dir or resume=False")
+        check_same_run(self.out / CONFIG_FILE, self.resolved.to_dict(), where=str(self.out), depth=1,
+                       fix="use another out_dir or resume=False")
 
     def _prepare_folder(self, resumed_step: int | None) -> None:
         """Rank 0: write config.json, then empty the logs (fresh run) or cut them back to the checkpoint."""
         checkpoints = self.out / CHECKPOINT_DIR
         checkpoints.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(self.out / CONFIG_FILE, json.dumps(self.resolved.to_dict(), indent=1) + "\n")
+        atomic_write_text(self.out / CONFIG_FILE, json.dumps(self.resolved.to_dict(), indent=1) + "\n")
         if resumed_step is None:
             for old in [*checkpoints.glob("step-*.pt"), checkpoints / LAST_CHECKPOINT]:
                 old.unlink(missing_ok=True)
@@ -716,9 +418,9 @@ class _Trainer:
         state = {"format_version": FORMAT_VERSION, "step": step, "world_size": self.group.world_size,
                  "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "rng": rng}
         folder = self.out / CHECKPOINT_DIR
-        _atomic_torch_save(state, folder / LAST_CHECKPOINT)
+        atomic_write(folder / LAST_CHECKPOINT, lambda tmp: torch.save(state, tmp))
         if self.config.keep_checkpoints:
-            _atomic_torch_save(state, folder / f"step-{step:08d}.pt")
+            atomic_write(folder / f"step-{step:08d}.pt", lambda tmp: torch.save(state, tmp))
 
 
 def _every(step: int, period: int) -> bool:
@@ -728,18 +430,6 @@ def _every(step: int, period: int) -> bool:
 
 def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _truncate_log(path: Path, keep) -> None:
@@ -755,7 +445,7 @@ def _truncate_log(path: Path, keep) -> None:
             continue
         if keep(line):
             kept.append(text + "\n")
-    _atomic_write_text(path, "".join(kept))
+    atomic_write_text(path, "".join(kept))
 
 
 # ------------------------------------------------------------------ randomness -------------------

@@ -231,7 +231,7 @@ def test_config_round_trips_through_json():
     cfg = tiny(modalities="kin, vis", causal=False, variant="no")
     assert cfg.modalities == ("vis", "kin")  # canonical order
     assert StiseNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    with pytest.raises(ValueError, match="unknown field.*'n_layer'"):
+    with pytest.raises(ValueError, match="unknown key.*'n_layer'"):
         StiseNetConfig.from_dict(cfg.to_dict() | {"n_layer": 3})
 
 

@@ -309,7 +309,7 @@ def test_train_config_round_trip_and_errors():
         train_config(kin_source="mtm")
     with pytest.raises(ValueError, match=r"^TrainConfig\.freeze_vis_trunk needs 'vis'"):
         train_config(freeze_vis_trunk=True)
-    with pytest.raises(ValueError, match="unknown field"):
+    with pytest.raises(ValueError, match="unknown key"):
         TrainConfig.from_dict({"lr": 1e-3})
 
 

@@ -1,0 +1,269 @@
+"""What defines a training run: its :class:`TrainConfig`, the config resolved from the data, the same-run check.
+
+A run folder's ``config.json`` is :meth:`ResolvedRun.to_dict`. A run may be resumed only with
+the same resolved config, the :data:`OPERATIONAL_FIELDS` aside; :func:`check_same_run` is that
+check, used by the trainer (on ``config.json``) and by the training plan
+(:mod:`stisenet.plan`, on ``train.config.json`` too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from generators.fileio import strict_from_dict
+from stisenet.config import StiseNetConfig
+from stisenet.trial import Trial
+from stisenet.windows import KIN_SOURCES, InputSpec, technique_ids, technique_vocabulary
+
+__all__ = ["FORMAT_VERSION", "OPERATIONAL_FIELDS", "ResolvedRun", "TrainConfig", "check_same_run",
+           "config_differences"]
+
+#: Version of the run folder's config.json and checkpoint layout.
+FORMAT_VERSION = 1
+#: TrainConfig fields that do not change what a run computes: a resumed run may change them.
+OPERATIONAL_FIELDS = ("log_every", "val_every", "ckpt_every", "keep_checkpoints", "num_workers")
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run besides its data, length and device.
+
+    The learning rate, loss weights, gradient clipping and the P1:P2 schedule are fields of
+    ``model`` (``model.lr`` ...), where :class:`~stisenet.schedule.ScheduledAdversarialOptimizer`
+    reads them; they are not repeated here. ``model.kin_dim``, ``evt_dim``, ``n_classes`` and
+    ``n_techniques`` are resolved from the training trials (the resolved config is in the run's
+    config.json); ``n_techniques`` keeps its value only when the trials carry no technique label.
+
+    Parameters
+    ----------
+    model : StiseNetConfig
+        The model.
+    batch_size : int
+        Windows per batch (per rank under DDP).
+    stride : int
+        Model frames between the starts of consecutive training windows.
+    seed : int
+        Seeds the model initialisation, the data order and the training randomness.
+    log_every : int
+        Updates between refreshes of the progress bar's losses and flushes of log.jsonl.
+    val_every : int
+        Updates between validations; 0: validate only at the end (when there are val trials).
+    ckpt_every : int
+        Updates between checkpoints (one is also written at the end).
+    keep_checkpoints : bool
+        Also keep every checkpoint as ``checkpoints/step-XXXXXXXX.pt``.
+    num_workers : int
+        DataLoader worker processes (0: load in the training process).
+    kin_source : {"psm", "all"}
+        Kinematic blocks (:func:`stisenet.windows.kinematic_features`).
+    technique_clusters : dict of str to int, optional
+        Technique label source: trial id -> cluster id (the clustering output). None: labels
+        from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
+    freeze_vis_trunk : bool
+        Keep the visual trunk fixed and train on its precomputed features (see :mod:`stisenet.train`).
+    init_from : str, optional
+        Fine-tuning: a training run folder whose final weights initialise the model (every
+        parameter of matching name and shape; the normaliser is refitted on this run's data).
+    head_map : dict of str to list of int, optional
+        With ``init_from``, how the state read-out (M's last layer, or a baseline's) is
+        initialised when the class sets differ: target class (as a string) -> source classes
+        whose weight rows are averaged; target classes not listed keep a fresh initialisation.
+        An empty dict re-initialises the whole read-out; None keeps it (same classes only).
+    freeze : list of str
+        P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
+        ``net`` ...; see ``p1_modules``).
+    unet_init : str, optional
+        Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
+        ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
+    """
+
+    model: StiseNetConfig = field(default_factory=StiseNetConfig)
+    batch_size: int = 16
+    stride: int = 5
+    seed: int = 0
+    log_every: int = 10
+    val_every: int = 0
+    ckpt_every: int = 500
+    keep_checkpoints: bool = False
+    num_workers: int = 0
+    kin_source: str = "psm"
+    technique_clusters: dict[str, int] | None = None
+    freeze_vis_trunk: bool = False
+    unet_init: str | None = None
+    init_from: str | None = None
+    head_map: dict[str, list[int]] | None = None
+    freeze: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if isinstance(self.model, Mapping):
+            self.model = StiseNetConfig.from_dict(dict(self.model))
+        for name in ("batch_size", "stride", "log_every", "ckpt_every"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
+                _fail(name, f"is {getattr(self, name)!r}", "use a positive integer")
+        for name in ("seed", "val_every", "num_workers"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 0:
+                _fail(name, f"is {getattr(self, name)!r}", "use an integer >= 0")
+        for name in ("keep_checkpoints", "freeze_vis_trunk"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(name, f"is {getattr(self, name)!r}", "use true or false")
+        if self.kin_source not in KIN_SOURCES:
+            _fail("kin_source", f"is {self.kin_source!r}", f"use one of {KIN_SOURCES}")
+        if self.technique_clusters is not None:
+            clusters = self.technique_clusters
+            if not isinstance(clusters, Mapping) or not all(
+                    isinstance(k, str) and _is_int(v) and v >= 0 for k, v in clusters.items()):
+                _fail("technique_clusters", "is not a mapping of trial id to cluster id",
+                      "use {trial_id: integer >= 0, ...}")
+            self.technique_clusters = dict(clusters)
+        self.freeze = tuple(self.freeze)
+        if self.head_map is not None:
+            if self.init_from is None:
+                _fail("head_map", "is set without init_from", "give the pretrained run in init_from")
+            if not isinstance(self.head_map, Mapping) or not all(
+                    isinstance(v, (list, tuple)) and all(_is_int(i) and i >= 0 for i in v) for v in self.head_map.values()):
+                _fail("head_map", "is not a mapping of target class to source classes", 'use {"0": [0, 3], ...}')
+            self.head_map = {str(k): [int(i) for i in v] for k, v in self.head_map.items()}
+        if (self.freeze_vis_trunk or self.unet_init is not None) and "vis" not in self.model.modalities:
+            _fail("freeze_vis_trunk" if self.freeze_vis_trunk else "unet_init", "needs 'vis' in model.modalities",
+                  "add 'vis' or drop the option")
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable dict of every field (``model`` as a nested dict)."""
+        return {**dataclasses.asdict(self), "model": self.model.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "TrainConfig":
+        """Build from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
+        return strict_from_dict(cls, d, "TrainConfig")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _fail(name: str, problem: str, fix: str):
+    raise ValueError(f"TrainConfig.{name} {problem}; {fix}")
+
+
+
+@dataclass
+class ResolvedRun:
+    """A run's settings once the training data has filled in the data-dependent ones (its config.json)."""
+
+    config: TrainConfig
+    spec: InputSpec
+    state_names: list[str]
+    event_names: list[str]
+    vocabulary: list[str] | None
+    train_ids: list[str]
+    val_ids: list[str]
+    world_size: int
+
+    @classmethod
+    def from_data(cls, config: TrainConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial],
+                  world_size: int) -> "ResolvedRun":
+        """Resolve ``config`` on the trials: vocabularies, normaliser, the model's data-dependent sizes.
+
+        Raises ``ValueError`` (one line) when there are no training trials or the trials disagree
+        on their state or event vocabularies.
+        """
+        if not train_trials:
+            raise ValueError("no training trials")
+        trials = [*train_trials, *val_trials]
+        model = config.model
+        state_names = list(train_trials[0].state_names)
+        other = [t.id for t in trials if list(t.state_names) != state_names]
+        if other:
+            raise ValueError(f"trials {other} have another state vocabulary than {train_trials[0].id!r}; "
+                             "map them to one vocabulary first")
+        event_names = []
+        if "evt" in model.modalities:
+            event_names = list(train_trials[0].event_names)
+            other = [t.id for t in trials if t.events is None or list(t.event_names) != event_names]
+            if other or not event_names:
+                raise ValueError(f"trials {other or [train_trials[0].id]} lack the events {event_names}; "
+                                 "drop 'evt' from the modalities or use trials with events")
+        spec = InputSpec.fit(model, train_trials, config.kin_source)
+        vocabulary = None
+        if config.technique_clusters is not None:
+            n_techniques = max(config.technique_clusters.values(), default=-1) + 1
+        else:
+            vocabulary = technique_vocabulary(train_trials)
+            n_techniques = len(vocabulary)
+        sizes = {"n_classes": len(state_names), "n_techniques": n_techniques or model.n_techniques}
+        if "kin" in model.modalities:
+            sizes["kin_dim"] = len(spec.kin_features)
+        if "evt" in model.modalities:
+            sizes["evt_dim"] = len(event_names)
+        resolved = dataclasses.replace(config, model=dataclasses.replace(model, **sizes))
+        return cls(resolved, spec, state_names, event_names, vocabulary, [t.id for t in train_trials],
+                   [t.id for t in val_trials], world_size)
+
+    def techniques(self, trials: Sequence[Trial]) -> list[int]:
+        """Technique label of each trial (-1: none), by the run's vocabulary or clusters."""
+        return technique_ids(trials, vocabulary=self.vocabulary, clusters=self.config.technique_clusters)
+
+    def to_dict(self) -> dict:
+        """The run's config.json."""
+        return {"format_version": FORMAT_VERSION, "train": self.config.to_dict(), "inputs": self.spec.to_dict(),
+                "state_names": self.state_names, "event_names": self.event_names,
+                "technique_vocabulary": self.vocabulary,
+                "trials": {"train": self.train_ids, "val": self.val_ids}, "world_size": self.world_size}
+
+
+
+def config_differences(stored: Mapping, current: Mapping, *, ignore: Sequence[str] = (),
+                       depth: int | None = None) -> list[str]:
+    """Dotted keys (at most six) where two run configs differ, operational keys aside.
+
+    Parameters
+    ----------
+    stored, current : Mapping
+        Run configs holding a ``"train"`` object (a TrainConfig's ``to_dict``), as read from JSON.
+    ignore : sequence of str
+        Top-level keys that may change between calls, besides ``train``'s :data:`OPERATIONAL_FIELDS`.
+    depth : int, optional
+        Name differences only down to this many levels (1: top-level keys); None: to the leaves.
+    """
+    def identity(d: Mapping) -> dict:
+        d = {k: v for k, v in d.items() if k not in ignore}
+        train = d.get("train")
+        if isinstance(train, Mapping):
+            d["train"] = {k: v for k, v in train.items() if k not in OPERATIONAL_FIELDS}
+        return d
+
+    return _differ(identity(stored), identity(json.loads(json.dumps(current))), depth)[:6]
+
+
+def check_same_run(path: str | Path, current: Mapping, *, where: str, fix: str, ignore: Sequence[str] = (),
+                   depth: int | None = None) -> None:
+    """Raise ``ValueError`` unless the run config stored at ``path`` equals ``current`` (see :func:`config_differences`).
+
+    The message reads ``"{where} holds a run with another config (differs in [...]); {fix}"``;
+    an unreadable ``path`` is refused too. A missing ``path`` passes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text())
+        differ = config_differences(stored, current, ignore=ignore, depth=depth)
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError):
+        raise ValueError(f"{where}: {path.name} is unreadable; use a new folder") from None
+    if differ:
+        raise ValueError(f"{where} holds a run with another config (differs in {differ}); {fix}")
+
+
+def _differ(a: Mapping, b: Mapping, depth: int | None, prefix: str = "") -> list[str]:
+    keys = []
+    for k in sorted(a.keys() | b.keys()):
+        if a.get(k) != b.get(k):
+            if isinstance(a.get(k), Mapping) and isinstance(b.get(k), Mapping) and depth != 1:
+                keys += _differ(a[k], b[k], None if depth is None else depth - 1, f"{prefix}{k}.")
+            else:
+                keys.append(f"{prefix}{k}")
+    return keys
