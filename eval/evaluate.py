@@ -1,8 +1,8 @@
 """Train and score a list of models under an evaluation protocol: the paper's Tables III/IV.
 
-For every split of the protocol (``eval.protocols``), every model (``stisenet``, ``no``, ``na``
-and the kinematics-only baselines ``lstm`` and ``tcn``) and every setting (causal, non-causal),
-one model is trained on the split's training trials with the same budget (``max_steps`` updates,
+For every split of the protocol (``eval.protocols``), every model (the variants of
+:mod:`stisenet.variants`: ``stisenet``, ``no``, ``na`` and the kinematics-only baselines) and
+every setting (causal, non-causal), one model is trained on the split's training trials with the same budget (``max_steps`` updates,
 same batch size and seed) and scored on its test trials. Metrics are computed per test trial
 (frame accuracy, segmental edit score, F1@{10,25,50}; ``eval.metrics``), averaged over the
 trials of a split, then averaged over splits (mean and standard deviation across splits).
@@ -18,36 +18,20 @@ Output folder::
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from eval.metrics import score_trials
-from eval.protocols import Split, held_out_nuisance, held_out_technique, k_fold, leave_one_surgeon_out
+from eval.metrics import METRICS, score_trials
+from eval.protocols import Split, make_splits  # noqa: F401 (make_splits: part of this module's API)
+from generators.fileio import atomic_write_text
+from stisenet.variants import BASELINES, VARIANTS
 
-MODELS = ("stisenet", "no", "na", "lstm", "tcn")
+#: The rows of a table: every variant (:mod:`stisenet.variants`).
+MODELS = VARIANTS
 SETTINGS = {"non-causal": False, "causal": True}
-METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
-PROTOCOLS = ("louo", "kfold", "held_out_technique", "held_out_nuisance")
-
-
-def make_splits(trials, protocol: str, *, k: int = 5, seed: int = 0, factor: str | None = None,
-                test_range: tuple[float, float] | None = None) -> list[Split]:
-    """The splits of `protocol` over `trials` (see :mod:`eval.protocols`)."""
-    if protocol == "louo":
-        return leave_one_surgeon_out(trials)
-    if protocol == "kfold":
-        return k_fold(trials, k, seed)
-    if protocol == "held_out_technique":
-        return held_out_technique(trials)
-    if protocol == "held_out_nuisance":
-        if factor is None or test_range is None:
-            raise ValueError("held_out_nuisance needs a factor key and a test range [low, high]")
-        return held_out_nuisance(trials, factor, *test_range, train_inside=False)
-    raise ValueError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
 
 
 def model_config(base, model: str, causal: bool, has_events: bool):
@@ -56,7 +40,7 @@ def model_config(base, model: str, causal: bool, has_events: bool):
     The kinematics-only baselines drop the visual options (U-Net initialisation, frozen trunk).
     """
     m = base.model
-    modalities = ("kin",) if model in ("lstm", "tcn") else tuple(x for x in m.modalities
+    modalities = ("kin",) if model in BASELINES else tuple(x for x in m.modalities
                                                                   if x != "evt" or has_events)
     visual = {} if "vis" in modalities else {"unet_init": None, "freeze_vis_trunk": False}
     return replace(base, model=replace(m, variant=model, causal=causal, modalities=modalities), **visual)
@@ -72,9 +56,7 @@ def _score_run(run_dir: Path, test_trials) -> dict:
     preds = [model.predict_trial(t) for t in test_trials]
     scores = score_trials(preds, [t.state for t in test_trials])
     scores["n_trials"] = len(test_trials)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps(scores, indent=1))
-    os.replace(tmp, cache)
+    atomic_write_text(cache, json.dumps(scores, indent=1))
     return scores
 
 
@@ -131,8 +113,8 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
               "max_steps": max_steps, "averaging": "per test trial, then mean over trials, then mean over splits",
               "tables": tables}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(result, indent=1))
-    (out / "results.md").write_text(to_markdown(result))
+    atomic_write_text(out / "results.json", json.dumps(result, indent=1))
+    atomic_write_text(out / "results.md", to_markdown(result))
     return result
 
 

@@ -45,13 +45,15 @@ both.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = [
     "F1_OVERLAPS",
+    "METRICS",
     "edit_score",
     "f1_score",
     "frame_accuracy",
@@ -268,6 +270,20 @@ def f1_score(pred: ArrayLike, gt: ArrayLike, overlap: float) -> float:
     if not 0.0 < overlap <= 1.0:
         raise ValueError(f"overlap must be an IoU fraction in (0, 1], got {overlap!r}")
     p, g = _labelled(pred, gt)
+    n_pred, n_gt, best_iou, best_gt = _best_matches(p, g)
+    # Greedy in temporal order: of the predicted segments that pass the
+    # threshold with the same best gt segment, the first one is the hit.
+    tp = np.unique(best_gt[best_iou >= overlap]).size
+    return float(2.0 * tp / (n_pred + n_gt) * 100.0)
+
+
+def _best_matches(p: np.ndarray, g: np.ndarray) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Segment counts of ``p`` and ``g``, and for every predicted segment its best same-label gt segment.
+
+    Returns ``(n_pred_segments, n_gt_segments, best_iou, best_gt)``: the highest IoU of each
+    predicted segment with a gt segment of its label (0 when none overlaps), and that gt
+    segment's index (the earliest on ties), both in temporal order of the predicted segments.
+    """
     p_lab, p_start, p_end = _runs(p)
     g_lab, g_start, g_end = _runs(g)
     # Segment index of every frame, then the runs where both indices are
@@ -287,12 +303,15 @@ def f1_score(pred: ArrayLike, gt: ArrayLike, overlap: float) -> float:
     # at least one gt segment, so each appears.
     order = np.lexsort((k, -iou, j))
     first = np.r_[True, j[order][1:] != j[order][:-1]]
-    best_iou = iou[order][first]
-    best_gt = k[order][first]
-    # Greedy in temporal order: of the predicted segments that pass the
-    # threshold with the same best gt segment, the first one is the hit.
-    tp = np.unique(best_gt[best_iou >= overlap]).size
-    return float(2.0 * tp / (p_lab.size + g_lab.size) * 100.0)
+    return p_lab.size, g_lab.size, iou[order][first], k[order][first]
+
+
+#: Every metric :func:`score_trials` reports, name -> ``metric(pred, gt)`` in percent, in report order.
+METRICS: dict[str, Callable[[ArrayLike, ArrayLike], float]] = {
+    "accuracy": frame_accuracy,
+    "edit": edit_score,
+    **{f"f1@{round(o * 100)}": partial(f1_score, overlap=o) for o in F1_OVERLAPS},
+}
 
 
 def score_trials(preds: Sequence[ArrayLike], gts: Sequence[ArrayLike]) -> dict[str, float]:
@@ -307,8 +326,9 @@ def score_trials(preds: Sequence[ArrayLike], gts: Sequence[ArrayLike]) -> dict[s
     Returns
     -------
     dict of str to float
-        ``{"accuracy", "edit", "f1@10", "f1@25", "f1@50"}``, each the unweighted
-        mean over trials of the per-trial percentage.
+        Every metric of :data:`METRICS` (``accuracy``, ``edit``, ``f1@10``,
+        ``f1@25``, ``f1@50``), each the unweighted mean over trials of the
+        per-trial percentage.
 
     Raises
     ------
@@ -328,15 +348,10 @@ def score_trials(preds: Sequence[ArrayLike], gts: Sequence[ArrayLike]) -> dict[s
         raise ValueError(f"preds and gts differ in number of trials ({len(preds)} vs {len(gts)})")
     if len(preds) == 0:
         raise ValueError("no trials to score")
-    names = ["accuracy", "edit", *(f"f1@{round(o * 100)}" for o in F1_OVERLAPS)]
-    per_trial = np.empty((len(preds), len(names)))
+    per_trial = np.empty((len(preds), len(METRICS)))
     for i, (pred, gt) in enumerate(zip(preds, gts)):
         try:
-            per_trial[i] = [
-                frame_accuracy(pred, gt),
-                edit_score(pred, gt),
-                *(f1_score(pred, gt, o) for o in F1_OVERLAPS),
-            ]
+            per_trial[i] = [metric(pred, gt) for metric in METRICS.values()]
         except ValueError as err:
             raise ValueError(f"trial {i}: {err}") from None
-    return {name: float(v) for name, v in zip(names, per_trial.mean(axis=0))}
+    return {name: float(v) for name, v in zip(METRICS, per_trial.mean(axis=0))}

@@ -11,6 +11,9 @@ appear in the order of the input trials on both sides of a split.
 * :func:`held_out_nuisance` — train where a nuisance value lies in a closed
   range, test outside it (or the other way round).
 
+:data:`PROTOCOLS` names them (the names ``stise evaluate --protocol`` takes) and
+:func:`make_splits` builds the splits of a protocol by name.
+
 Guarantees: a split's train and test ids are disjoint (:class:`Split` checks),
 so no trial of a held-out surgeon or technique is ever trained on, and every
 trial lands on one side or the other. Impossible requests (a single surgeon, k
@@ -32,11 +35,13 @@ import numpy as np
 from stisenet.trial import Trial
 
 __all__ = [
+    "PROTOCOLS",
     "Split",
     "held_out_nuisance",
     "held_out_technique",
     "k_fold",
     "leave_one_surgeon_out",
+    "make_splits",
     "nuisance_value",
 ]
 
@@ -290,6 +295,35 @@ def nuisance_value(trial: Trial, key: str) -> Any:
         if found:
             return value
     raise ValueError(f"trial {trial.id!r} has no nuisance value {key!r} (looked in meta and meta['nuisance'])")
+
+
+#: Every protocol by name -> what it holds out, in the order of the paper's tables.
+PROTOCOLS: dict[str, str] = {
+    "louo": "leave one surgeon out",
+    "kfold": "k folds over the trials (k, seed)",
+    "held_out_technique": "one split per technique",
+    "held_out_nuisance": "train inside a nuisance range, test outside it (factor, test_range)",
+}
+
+
+def make_splits(trials: Sequence[Trial], protocol: str, *, k: int = 5, seed: int = 0, factor: str | None = None,
+                test_range: tuple[float, float] | None = None) -> list[Split]:
+    """The splits of ``protocol`` (one of :data:`PROTOCOLS`) over ``trials``.
+
+    ``k`` and ``seed`` are those of ``kfold``; ``factor`` (a nuisance key) and ``test_range``
+    (low, high) those of ``held_out_nuisance``, which tests inside the range.
+    """
+    if protocol == "louo":
+        return leave_one_surgeon_out(trials)
+    if protocol == "kfold":
+        return k_fold(trials, k, seed)
+    if protocol == "held_out_technique":
+        return held_out_technique(trials)
+    if protocol == "held_out_nuisance":
+        if factor is None or test_range is None:
+            raise ValueError("held_out_nuisance needs a factor key and a test range [low, high]")
+        return held_out_nuisance(trials, factor, *test_range, train_inside=False)
+    raise ValueError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
 
 
 def _leave_one_group_out(trials: Sequence[Trial], key: str) -> list[Split]:

@@ -45,9 +45,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from eval.metrics import METRICS
+from generators.fileio import atomic_write_text
+
 __all__ = ["find_files", "render_report", "write_report"]
 
-METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 _SKIP_DIRS = {"episodes", "checkpoints", "__pycache__", "node_modules"}
 _NOT_LOSSES = {"step", "epoch", "phase"}
 
@@ -364,6 +366,20 @@ def _one_robustness(path: Path, root: Path) -> str:
                  "reference's; mCE = mean CE over factors; relative CE subtracts each model's clean error. Drift: "
                  "mean L2 move of a code between the clean and the perturbed rendering of a frame, over the clean "
                  "codes' RMS spread. Probe: cross-validated linear decoding of the level from the code (%).</p>")
+    parts.append(_robustness_summary(data, models, summary))
+    parts += [_robustness_factor(factor, f, data, models) for factor, f in factors.items()]
+    try:
+        parts.append(_img(_png(lambda t: plot_accuracy(data, t)), "accuracy against level"))
+        drift = io.BytesIO()
+        if plot_drift(data, drift) is not None:
+            parts.append(_img(drift.getvalue(), "drift of e1 and e2 against level"))
+    except (KeyError, TypeError, ValueError) as err:
+        parts.append(_note(f"could not draw the robustness figures: {_e(err)}"))
+    return "\n".join(parts)
+
+
+def _robustness_summary(data: dict, models: list[str], summary: dict) -> str:
+    """The summary table of a robustness result: one row per model."""
     rows = []
     for m in models:
         s = summary.get(m, {})
@@ -372,44 +388,40 @@ def _one_robustness(path: Path, root: Path) -> str:
                   (s.get("relative_mce"), 3), (s.get("drift_e1"), 3), (s.get("drift_e2"), 3),
                   (s.get("probe_e1"), 1), (s.get("probe_e2"), 1)]
         rows.append([m, data["models"][m].get("variant"), *(_Raw(_fmt(v, d)) for v, d in values)])
-    parts.append("<h4>Summary</h4>" + _table(
+    return "<h4>Summary</h4>" + _table(
         ["model", "variant", "clean acc. (%)", "perturbed acc. (%)", "mCE", "relative mCE", "drift e1", "drift e2",
-         "probe e1 (%)", "probe e2 (%)"], rows))
-    for factor, f in factors.items():
-        levels = f.get("levels", [])
-        parts.append(f"<h4>{_e(factor)}</h4>")
-        header = ["level", "trials", *(f"{m} acc." for m in models), *(f"{m} edit" for m in models),
-                  *(f"{m} F1@50" for m in models)]
-        body = [[lv["label"], lv.get("n_trials"), *(lv["scores"][m]["accuracy"] for m in models),
-                 *(lv["scores"][m]["edit"] for m in models), *(lv["scores"][m]["f1@50"] for m in models)]
-                for lv in levels]
-        parts.append(_table(header, body, digits=1))
-        parts.append(_table(["model", "CE", "relative CE"],
-                            [[m, f.get("ce", {}).get(m), f.get("relative_ce", {}).get(m)] for m in models], 3))
-        with_codes = [m for m in models if data["models"][m].get("has_codes")]
-        if with_codes:
-            body = []
-            for lv in levels:
-                row = [lv["label"]]
-                for m in with_codes:
-                    d = lv.get("drift", {}).get(m) or {}
-                    row += [d.get("e1"), d.get("e2")]
-                body.append(row)
-            parts.append(_table(["level", *(f"{m} drift {c}" for m in with_codes for c in ("e1", "e2"))], body, 3))
-            probe_rows = []
+         "probe e1 (%)", "probe e2 (%)"], rows)
+
+
+def _robustness_factor(factor: str, f: dict, data: dict, models: list[str]) -> str:
+    """One factor of a robustness result: scores per level, CE, and for models with codes drift and probe."""
+    levels = f.get("levels", [])
+    parts = [f"<h4>{_e(factor)}</h4>"]
+    header = ["level", "trials", *(f"{m} acc." for m in models), *(f"{m} edit" for m in models),
+              *(f"{m} F1@50" for m in models)]
+    body = [[lv["label"], lv.get("n_trials"), *(lv["scores"][m]["accuracy"] for m in models),
+             *(lv["scores"][m]["edit"] for m in models), *(lv["scores"][m]["f1@50"] for m in models)]
+            for lv in levels]
+    parts.append(_table(header, body, digits=1))
+    parts.append(_table(["model", "CE", "relative CE"],
+                        [[m, f.get("ce", {}).get(m), f.get("relative_ce", {}).get(m)] for m in models], 3))
+    with_codes = [m for m in models if data["models"][m].get("has_codes")]
+    if with_codes:
+        body = []
+        for lv in levels:
+            row = [lv["label"]]
             for m in with_codes:
-                p = f.get("probe", {}).get(m)
-                probe_rows.append([m, None, None, None, "no probe"] if not p else
-                                  [m, p.get("e1"), p.get("e2"), p.get("chance"), p.get("cv")])
-            parts.append(_table(["model", "probe e1 (%)", "probe e2 (%)", "chance (%)", "cross-validation"],
-                                probe_rows, 1))
-    try:
-        parts.append(_img(_png(lambda t: plot_accuracy(data, t)), "accuracy against level"))
-        drift = io.BytesIO()
-        if plot_drift(data, drift) is not None:
-            parts.append(_img(drift.getvalue(), "drift of e1 and e2 against level"))
-    except (KeyError, TypeError, ValueError) as err:
-        parts.append(_note(f"could not draw the robustness figures: {_e(err)}"))
+                d = lv.get("drift", {}).get(m) or {}
+                row += [d.get("e1"), d.get("e2")]
+            body.append(row)
+        parts.append(_table(["level", *(f"{m} drift {c}" for m in with_codes for c in ("e1", "e2"))], body, 3))
+        probe_rows = []
+        for m in with_codes:
+            p = f.get("probe", {}).get(m)
+            probe_rows.append([m, None, None, None, "no probe"] if not p else
+                              [m, p.get("e1"), p.get("e2"), p.get("chance"), p.get("cv")])
+        parts.append(_table(["model", "probe e1 (%)", "probe e2 (%)", "chance (%)", "cross-validation"],
+                            probe_rows, 1))
     return "\n".join(parts)
 
 
@@ -584,7 +596,5 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     page = render_report(run_dir)
     path = Path(out) if out is not None else Path(run_dir) / "report.html"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(page, encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, page)
     return path

@@ -52,14 +52,14 @@ from typing import Any
 
 import numpy as np
 
-from eval.metrics import score_trials
+from eval.metrics import METRICS, score_trials
 from generators.sweep import load_sweep
 from stisenet.data import open_dataset
+from stisenet.variants import REFERENCE
 from stisenet.windows import model_frame_of, resample_indices
 
 __all__ = [
     "FORMAT_VERSION",
-    "METRICS",
     "Level",
     "evaluate_robustness",
     "plot_accuracy",
@@ -68,7 +68,6 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
-METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 AVERAGING = ("every metric is computed per trial (eval.metrics), then averaged over the trials of a level "
              "(unweighted mean), as eval.metrics.score_trials does")
 NOMINAL = "nominal"
@@ -211,16 +210,79 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
         On no runs, an unknown reference, a factor in two sweeps, levels with different
         episodes, a level without trials, or a run that cannot read the trials.
     """
-    from tqdm.auto import tqdm
-
-    from stisenet.run import load_run
-
     if not runs:
         raise ValueError("no runs to evaluate")
     if not sweeps:
         raise ValueError("no sweep to evaluate on")
     if probe_frames < 2 or folds < 2:
         raise ValueError(f"probe_frames and folds must be >= 2, got {probe_frames} and {folds}")
+    models, paths = _load_runs(runs, device)
+    names = list(models)
+    variants = {n: m.model.config.variant for n, m in models.items()}
+    reference, rule = _reference(reference, variants)
+    has_codes = {n: getattr(m.model, "E", None) is not None for n, m in models.items()}  # no e1/e2: "na", baselines
+    plan = _sweep_plan(sweeps)
+    datasets = _open_levels(plan, split, models)
+    renderings, gts = _render_all(datasets, models, has_codes, batch_size, progress)
+
+    result: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "averaging": AVERAGING,
+        "metrics": list(METRICS),
+        "error": "100 - accuracy (frame accuracy, percent)",
+        "reference": reference,
+        "reference_rule": rule,
+        "models": {n: {"run": paths[n], "variant": variants[n], "modalities": list(models[n].spec.modalities),
+                       "causal": bool(models[n].model.config.causal), "has_codes": has_codes[n]} for n in names},
+        "sweeps": [{"path": p, "nominal": nom.dataset if nom else None, "factors": list(f)} for p, nom, f in plan],
+    }
+    result["factors"], cleans = _score_factors(plan, renderings, gts, has_codes, reference,
+                                               probe=(probe_frames, folds, seed))
+    result["summary"] = _summary(result, names, cleans)
+    first_nominal = plan[0][1]
+    if keep_nominal_codes and first_nominal is not None:
+        trials = datasets[first_nominal.dataset]
+        result["_nominal_codes"] = {
+            n: [(t.id, r.codes["e1"], r.codes["e2"],
+                 t.state[resample_indices(t.n_frames, t.meta["fps"], models[n].spec.fps)])
+                for t, r in zip(trials, renderings[first_nominal.dataset][n])]
+            for n in names if has_codes[n]}
+    return result
+
+
+def _score_factors(plan, renderings, gts, has_codes: dict[str, bool], reference: str,
+                   probe: tuple[int, int, int]) -> tuple[dict[str, dict], list[dict]]:
+    """The ``factors`` entry of the result, and the nominal level's entry of every sweep that has one.
+
+    ``probe`` is (probe_frames, folds, seed) of the nuisance probe.
+    """
+    names = list(has_codes)
+    factors_out: dict[str, dict] = {}
+    cleans = []
+    for sweep_path, nominal, factors in plan:
+        clean = (renderings[nominal.dataset], _spreads(renderings[nominal.dataset], has_codes)) if nominal else None
+        nominal_entry = _level_entry(nominal, renderings, gts, names, clean) if nominal else None
+        if nominal:
+            cleans.append(nominal_entry)
+        for factor, levels in factors.items():
+            entries = [nominal_entry] if nominal else []
+            entries += [_level_entry(level, renderings, gts, names, clean) for level in levels]
+            factor_levels = ([nominal] if nominal else []) + levels
+            factors_out[factor] = {
+                "sweep": sweep_path,
+                "levels": entries,
+                "ce": _ce(entries, names, reference, relative=False),
+                "relative_ce": _ce(entries, names, reference, relative=True),
+                "probe": {n: (_probe([renderings[lv.dataset][n] for lv in factor_levels], *probe)
+                              if has_codes[n] else None) for n in names},
+            }
+    return factors_out, cleans
+
+
+def _load_runs(runs: Mapping[str, Any], device: str) -> tuple[dict[str, Any], dict[str, str | None]]:
+    """Name -> loaded run, and name -> run folder (None for a run given loaded)."""
+    from stisenet.run import load_run
+
     models: dict[str, Any] = {}
     paths: dict[str, str | None] = {}
     for name, run in runs.items():
@@ -230,18 +292,25 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
         else:
             paths[name] = None
         models[name] = run
-    names = list(models)
-    variants = {n: m.model.config.variant for n, m in models.items()}
-    if reference is None:
-        reference = next((n for n in names if variants[n] == "na"), names[0])
-        rule = "first run of variant 'na'" if variants[reference] == "na" else "first run (no 'na' run given)"
-    elif reference not in models:
-        raise ValueError(f"reference {reference!r} is not one of the runs {names}")
-    else:
-        rule = "given"
-    has_codes = {n: getattr(m.model, "E", None) is not None for n, m in models.items()}  # no e1/e2: "na", baselines
+    return models, paths
 
-    plan = []  # (sweep path, nominal Level or None, {factor: [Level]})
+
+def _reference(reference: str | None, variants: dict[str, str]) -> tuple[str, str]:
+    """The reference model of the corruption error and the rule that chose it."""
+    names = list(variants)
+    if reference is None:
+        reference = next((n for n in names if variants[n] == REFERENCE), names[0])
+        if variants[reference] == REFERENCE:
+            return reference, f"first run of variant '{REFERENCE}'"
+        return reference, f"first run (no '{REFERENCE}' run given)"
+    if reference not in variants:
+        raise ValueError(f"reference {reference!r} is not one of the runs {names}")
+    return reference, "given"
+
+
+def _sweep_plan(sweeps: Sequence[str | Path]) -> list[tuple[str, Level | None, dict[str, list[Level]]]]:
+    """(sweep path, nominal Level or None, {factor: [Level]}) per sweep; a factor may be swept once."""
+    plan = []
     seen: dict[str, str] = {}
     for sweep in sweeps:
         nominal, factors = sweep_levels(sweep)
@@ -250,8 +319,13 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
                 raise ValueError(f"factor {factor!r} is swept in both {seen[factor]} and {sweep}; give one of them")
             seen[factor] = str(sweep)
         plan.append((str(Path(sweep).resolve()), nominal, factors))
+    return plan
 
-    datasets = {}  # dataset path -> trials (lazy images)
+
+def _open_levels(plan, split, models: dict[str, Any]) -> dict[str, Any]:
+    """Dataset path -> its trials (lazy images), for every level; checks that a sweep's levels hold
+    the same episodes and that every run predicts the sweep's states."""
+    datasets = {}
     for _, nominal, factors in plan:
         for level in ([nominal] if nominal else []) + [lv for lvs in factors.values() for lv in lvs]:
             trials = open_dataset(level.dataset, split=split)
@@ -264,66 +338,33 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
         for lv, other in zip(levels[1:], ids[1:]):
             if other != ids[0]:
                 raise ValueError(f"sweep {sweep_path}: {lv.dataset} holds other episodes than {levels[0].dataset}")
+    first = datasets[next(iter(datasets))][0]
     for name, run in models.items():
-        first = datasets[next(iter(datasets))][0]
         if list(first.state_names) != run.state_names:
             raise ValueError(f"run {name!r} predicts other states than the sweep labels "
                              f"({len(run.state_names)} vs {len(first.state_names)}); "
                              "use runs trained on this vocabulary")
+    return datasets
 
-    renderings: dict[str, dict[str, list[_Rendering]]] = {}  # dataset -> model -> per trial
+
+def _render_all(datasets: dict[str, Any], models: dict[str, Any], has_codes: dict[str, bool], batch_size: int,
+                progress: bool) -> tuple[dict[str, dict[str, list[_Rendering]]], dict[str, list[np.ndarray]]]:
+    """Every model on every trial of every level: dataset -> model -> renderings, and dataset -> states."""
+    from tqdm.auto import tqdm
+
+    renderings: dict[str, dict[str, list[_Rendering]]] = {}
     gts: dict[str, list[np.ndarray]] = {}
     total = sum(len(t) for t in datasets.values())
     with tqdm(total=total, desc="robustness", unit="trial", disable=not progress, dynamic_ncols=True) as bar:
         for path, trials in datasets.items():
-            renderings[path] = {n: [] for n in names}
+            renderings[path] = {n: [] for n in models}
             gts[path] = []
             for trial in trials:
                 gts[path].append(trial.state)
                 for name, run in models.items():
                     renderings[path][name].append(_render(run, trial, has_codes[name], batch_size))
                 bar.update(1)
-
-    result: dict[str, Any] = {
-        "format_version": FORMAT_VERSION,
-        "averaging": AVERAGING,
-        "metrics": list(METRICS),
-        "error": "100 - accuracy (frame accuracy, percent)",
-        "reference": reference,
-        "reference_rule": rule,
-        "models": {n: {"run": paths[n], "variant": variants[n], "modalities": list(models[n].spec.modalities),
-                       "causal": bool(models[n].model.config.causal), "has_codes": has_codes[n]} for n in names},
-        "sweeps": [{"path": p, "nominal": nom.dataset if nom else None, "factors": list(f)} for p, nom, f in plan],
-        "factors": {},
-    }
-    clean_by_sweep = {}
-    for sweep_path, nominal, factors in plan:
-        clean = (renderings[nominal.dataset], _spreads(renderings[nominal.dataset], has_codes)) if nominal else None
-        nominal_entry = _level_entry(nominal, renderings, gts, names, clean) if nominal else None
-        if nominal:
-            clean_by_sweep[sweep_path] = nominal_entry
-        for factor, levels in factors.items():
-            entries = [nominal_entry] if nominal else []
-            entries += [_level_entry(level, renderings, gts, names, clean) for level in levels]
-            factor_levels = ([nominal] if nominal else []) + levels
-            result["factors"][factor] = {
-                "sweep": sweep_path,
-                "levels": entries,
-                "ce": _ce(entries, names, reference, relative=False),
-                "relative_ce": _ce(entries, names, reference, relative=True),
-                "probe": {n: (_probe([renderings[lv.dataset][n] for lv in factor_levels], probe_frames, folds, seed)
-                              if has_codes[n] else None) for n in names},
-            }
-    result["summary"] = _summary(result, names, list(clean_by_sweep.values()))
-    first_nominal = plan[0][1]
-    if keep_nominal_codes and first_nominal is not None:
-        trials = datasets[first_nominal.dataset]
-        result["_nominal_codes"] = {
-            n: [(t.id, r.codes["e1"], r.codes["e2"],
-                 t.state[resample_indices(t.n_frames, t.meta["fps"], models[n].spec.fps)])
-                for t, r in zip(trials, renderings[first_nominal.dataset][n])]
-            for n in names if has_codes[n]}
-    return result
+    return renderings, gts
 
 
 def _render(run, trial, with_codes: bool, batch_size: int) -> _Rendering:
@@ -464,7 +505,7 @@ def plot_accuracy(result: dict, target, metric: str = "accuracy"):
     target : str, pathlib.Path or binary file
         Where the PNG goes.
     metric : str
-        One of :data:`METRICS`.
+        One of :data:`eval.metrics.METRICS`.
 
     Returns
     -------

@@ -23,11 +23,11 @@ def load_config(path: str | None) -> dict:
 
 def write_resolved(out_dir: Path, verb: str, config: dict) -> Path:
     """Write the verb's resolved config as ``<out_dir>/<verb>.config.json`` (atomically)."""
+    from generators.fileio import atomic_write_text
+
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{verb}.config.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(config, indent=1, sort_keys=True))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(config, indent=1, sort_keys=True))
     return path
 
 

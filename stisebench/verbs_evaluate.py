@@ -8,13 +8,18 @@ from stisebench.common import CliError, load_config, parse_list, write_resolved
 
 
 def add_evaluate(sub) -> None:
+    from eval.protocols import PROTOCOLS
+    from stisenet.variants import VARIANTS, describe
+
     p = sub.add_parser("evaluate", help="train and score models under a protocol (the paper's Tables III/IV)",
                        description="For every split of the protocol, model and setting: train with the same "
                                    "budget, predict the test trials, score them; write results.json and "
                                    "results.md. Rerunning resumes finished and interrupted runs.")
     p.add_argument("--data", required=True, help="dataset folder or jigsaws:PATH")
-    p.add_argument("--protocol", required=True, choices=["louo", "kfold", "held_out_technique", "held_out_nuisance"])
-    p.add_argument("--models", default="stisenet,no,na,lstm,tcn", help="comma-separated (default all five)")
+    p.add_argument("--protocol", required=True, choices=list(PROTOCOLS),
+                   help="; ".join(f"{name}: {what}" for name, what in PROTOCOLS.items()))
+    p.add_argument("--models", default=",".join(VARIANTS),
+                   help=f"comma-separated variants: {describe()} (default all of them)")
     p.add_argument("--settings", default="non-causal,causal", help="causal and/or non-causal")
     p.add_argument("--k", type=int, default=5, help="folds for --protocol kfold")
     p.add_argument("--factor", help="nuisance key for held_out_nuisance, e.g. light.intensity")
@@ -30,14 +35,20 @@ def add_evaluate(sub) -> None:
 
 
 def _evaluate(args) -> int:
-    from eval.evaluate import evaluate, make_splits
+    from eval.evaluate import evaluate
+    from eval.protocols import make_splits
     from stisenet.data import open_dataset
+    from stisenet.plan import default_modalities
     from stisenet.train import TrainConfig
+    from stisenet.variants import VARIANTS
 
+    models = [m for m in args.models.split(",") if m]
+    unknown = [m for m in models if m not in VARIANTS]
+    if unknown or not models:
+        raise CliError(f"--models {args.models!r}: use a comma-separated subset of {','.join(VARIANTS)}")
     trials = list(open_dataset(args.data))
     if not trials:
         raise CliError(f"{args.data} holds no trials")
-    models = [m for m in args.models.split(",") if m]
     settings = [s for s in args.settings.split(",") if s]
     test_range = parse_list(args.test_range)
     if test_range is not None and len(test_range) != 2:
@@ -47,9 +58,7 @@ def _evaluate(args) -> int:
     d = load_config(args.config)
     d.setdefault("seed", args.seed)
     if args.modalities or "modalities" not in d.get("model", {}):
-        has_images = trials[0].has_rgb and trials[0].has_mask
-        default = ("vis,kin,evt" if has_images else "kin,evt") if trials[0].events is not None else "kin"
-        d.setdefault("model", {})["modalities"] = args.modalities or default
+        d.setdefault("model", {})["modalities"] = args.modalities or ",".join(default_modalities(trials))
     base = TrainConfig.from_dict(d)
     out = Path(args.out)
     result = evaluate(trials, splits, base, out, models=models, settings=settings, max_steps=args.max_steps,

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from generators.fileio import atomic_write, atomic_write_text, strict_from_dict
 from stisenet.trial import Trial
 from stisenet.unet import PAPER_CLASSES, UNet, to_paper_classes
 
@@ -111,12 +111,7 @@ class SegmentationConfig:
     @classmethod
     def from_dict(cls, d: Mapping) -> "SegmentationConfig":
         """Build from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
-        known = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ValueError(f"SegmentationConfig got unknown field(s) {unknown}; remove them "
-                             f"(known: {', '.join(known)})")
-        return cls(**d)
+        return strict_from_dict(cls, d, "SegmentationConfig")
 
 
 def _is_int(value) -> bool:
@@ -248,6 +243,38 @@ def train_unet(config: SegmentationConfig, train_trials: Sequence[Trial], val_tr
                          "set SegmentationConfig.image_size")
     weight = _class_weights(target, len(PAPER_CLASSES), cfg.class_weighting)
 
+    unet, losses = _fit(cfg, rgb, target, weight, device, progress)
+
+    val_trials = list(val_trials or ())
+    if val_trials:
+        val_rgb, val_target = segmentation_frames(val_trials, cfg.stride, cfg.image_size or rgb.shape[-1])
+        iou = segmentation_iou(unet, val_rgb, val_target, device=device)
+    else:
+        val_rgb, iou = rgb[:0], segmentation_iou(unet, rgb, target, device=device)
+    scored = [v for v in iou.values() if v is not None]
+    report = {
+        "config": cfg.to_dict(),
+        "image_size": int(rgb.shape[-1]),
+        "classes": list(PAPER_CLASSES),
+        "class_weights": weight.tolist() if weight is not None else None,
+        "trials": {"train": [t.id for t in train_trials], "val": [t.id for t in val_trials]},
+        "frames": {"train": int(len(rgb)), "val": int(len(val_rgb))},
+        "final_loss": float(np.mean(losses[-10:])) if losses else None,
+        "iou_split": "val" if val_trials else "train",
+        "iou": iou,
+        "mean_iou": float(np.mean(scored)) if scored else None,
+    }
+    if out_dir is not None:
+        _save(unet, report, Path(out_dir))
+    return unet, report
+
+
+def _fit(cfg: SegmentationConfig, rgb: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None,
+         device: torch.device, progress: bool) -> tuple[UNet, list[float]]:
+    """The training loop: ``cfg.steps`` Adam updates on batches of a seeded permutation per epoch.
+
+    Returns the frozen U-Net and the loss of every update.
+    """
     torch.manual_seed(cfg.seed)
     unet = UNet(3, len(PAPER_CLASSES), cfg.width, cfg.depth).to(device)
     optimizer = torch.optim.Adam(unet.parameters(), lr=cfg.lr)
@@ -272,33 +299,15 @@ def train_unet(config: SegmentationConfig, train_trials: Sequence[Trial], val_tr
             if (step + 1) % 10 == 0 or step + 1 == cfg.steps:
                 bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}", refresh=False)
     unet.freeze()
+    return unet, losses
 
-    val_trials = list(val_trials or ())
-    if val_trials:
-        val_rgb, val_target = segmentation_frames(val_trials, cfg.stride, cfg.image_size or rgb.shape[-1])
-        iou = segmentation_iou(unet, val_rgb, val_target, device=device)
-    else:
-        val_rgb, iou = rgb[:0], segmentation_iou(unet, rgb, target, device=device)
-    scored = [v for v in iou.values() if v is not None]
-    report = {
-        "config": cfg.to_dict(),
-        "image_size": int(rgb.shape[-1]),
-        "classes": list(PAPER_CLASSES),
-        "class_weights": weight.tolist() if weight is not None else None,
-        "trials": {"train": [t.id for t in train_trials], "val": [t.id for t in val_trials]},
-        "frames": {"train": int(len(rgb)), "val": int(len(val_rgb))},
-        "final_loss": float(np.mean(losses[-10:])) if losses else None,
-        "iou_split": "val" if val_trials else "train",
-        "iou": iou,
-        "mean_iou": float(np.mean(scored)) if scored else None,
-    }
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu() for k, v in unet.state_dict().items()}
-        _atomic(out / UNET_FILE, lambda tmp: torch.save(state, tmp))
-        _atomic(out / UNET_CONFIG_FILE, lambda tmp: tmp.write_text(json.dumps(report, indent=1) + "\n"))
-    return unet, report
+
+def _save(unet: UNet, report: dict, out: Path) -> None:
+    """``unet.pt`` (the state_dict, on the CPU) and ``unet.json`` (the report) in ``out``, each written atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in unet.state_dict().items()}
+    atomic_write(out / UNET_FILE, lambda tmp: torch.save(state, tmp))
+    atomic_write_text(out / UNET_CONFIG_FILE, json.dumps(report, indent=1) + "\n")
 
 
 def load_unet(path: str | Path, *, device: str | torch.device = "cpu") -> UNet:
@@ -319,9 +328,3 @@ def load_unet(path: str | Path, *, device: str | torch.device = "cpu") -> UNet:
     unet = UNet(3, len(PAPER_CLASSES), cfg.width, cfg.depth)
     unet.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
     return unet.to(device).freeze()
-
-
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)

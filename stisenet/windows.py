@@ -47,6 +47,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from generators.fileio import strict_from_dict
 from stisenet.config import MODALITIES, StiseNetConfig
 from stisenet.trial import Trial
 from stisenet.unet import mask_to_channel, to_paper_classes
@@ -482,10 +483,14 @@ class InputSpec:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "InputSpec":
-        """Inverse of :meth:`to_dict`."""
-        normalizer = Normalizer.from_dict(d["normalizer"]) if d["normalizer"] is not None else None
-        return cls(tuple(d["modalities"]), d["fps"], d["kin_source"], normalizer, d["image_size"],
-                   d["in_channels"], list(d["kin_features"]))
+        """Inverse of :meth:`to_dict`; unknown keys are an error, missing keys take defaults."""
+        d = dict(d)
+        if d.get("normalizer") is not None:
+            d["normalizer"] = Normalizer.from_dict(d["normalizer"])
+        for name, kind in (("modalities", tuple), ("kin_features", list)):
+            if name in d:
+                d[name] = kind(d[name])
+        return strict_from_dict(cls, d, "InputSpec")
 
 
 def _resize(frames: np.ndarray, size: int, interpolation: int) -> np.ndarray:
