@@ -111,47 +111,19 @@ def run_cluster(args) -> int:
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="h5py not installed")  # tslearn's, at import; hdf5 is not used
-        from stisenet.cluster import DEFAULT_COLUMNS, ClusterConfig, cluster_trials, plot_elbow_silhouette
+        from stisenet.cluster import cluster_trials, plot_elbow_silhouette
     from stisenet.data import open_dataset
 
     s = _settings(args, CLUSTER_DEFAULTS, "cluster")
-    if not s["data"]:
-        raise CliError("give the trials with --data DATASET or --data jigsaws:PATH")
-    uri = str(s["data"])
-    jigsaws = uri.startswith("jigsaws:")
-    split = s["split"]
-    if jigsaws and split not in (None, "all"):
-        raise CliError("JIGSAWS has no stored splits: drop --split (every trial of the task folder is clustered)")
-    if split is None:
-        split = None if jigsaws else "train"
-    out = Path(s["out"]) if s["out"] else Path(uri[len("jigsaws:"):] if jigsaws else uri) / "clusters"
-
+    uri, split, out = _cluster_source(s)
     dataset = open_dataset(uri, split=None if split == "all" else split)
     trials = list(tqdm(dataset, desc="load trials", unit="trial", disable=not _progress_default(args)))
     if len(trials) < 3:
         raise CliError(f"{uri}{f' (split {split})' if split and split != 'all' else ''} has {len(trials)} trial(s); "
                        "clustering with silhouettes needs at least 3")
-    k_min, k_max = int(s["k_min"]), int(s["k_max"])
-    if k_min < 2:
-        raise CliError(f"--k-min must be >= 2, got {k_min}")
-    if k_min > len(trials) - 1:
-        raise CliError(f"--k-min {k_min} needs more trials: {len(trials)} trials allow k <= {len(trials) - 1}")
-    if k_max > len(trials) - 1:
-        print(f"note: --k-max {k_max} lowered to {len(trials) - 1} ({len(trials)} trials; silhouettes need "
-              "k < n_trials)", file=sys.stderr)
-        k_max = len(trials) - 1
-    if k_max < k_min:
-        raise CliError(f"--k-max {k_max} is below --k-min {k_min}")
-    columns = parse_list(s["columns"], str) if isinstance(s["columns"], str) else s["columns"]
-    try:
-        config = ClusterConfig(
-            k_range=range(k_min, k_max + 1), target_hz=float(s["hz"]) or None,
-            sakoe_chiba_radius=float(s["radius"]) or None, n_init=int(s["n_init"]), seed=int(s["seed"]),
-            columns=tuple(columns) if columns else DEFAULT_COLUMNS, normalize=s["normalize"])
-    except ValueError as err:
-        raise CliError(f"bad clustering setting: {err}") from None
-    print(f"clustering {len(trials)} trials for k = {k_min}..{k_max} (DTW at {config.target_hz or 'full'} Hz) ...",
-          file=sys.stderr)
+    config = _cluster_config(s, len(trials))
+    print(f"clustering {len(trials)} trials for k = {config.k_range[0]}..{config.k_range[-1]} "
+          f"(DTW at {config.target_hz or 'full'} Hz) ...", file=sys.stderr)
     try:
         result = cluster_trials(trials, config)
     except RuntimeError as err:
@@ -163,15 +135,55 @@ def run_cluster(args) -> int:
         "truth": {t.id: {"technique": t.meta.get("technique"), "surgeon": t.meta.get("surgeon")} for t in trials},
     }
     _write_json(out / "clusters.json", d)
-    name = Path(uri[len("jigsaws:"):] if jigsaws else uri).name
+    name = Path(uri[len("jigsaws:"):] if uri.startswith("jigsaws:") else uri).name
     plot_elbow_silhouette(result, out / "fig4.png", title=f"{name}: {len(trials)} trials")
-    write_resolved(out, "cluster", s | {"data": uri, "split": split, "k_max": k_max, "out": str(out),
-                                       "cluster": config.to_dict()})
+    write_resolved(out, "cluster", s | {"data": uri, "split": split, "k_max": config.k_range[-1],
+                                       "out": str(out), "cluster": config.to_dict()})
     print(f"chosen k: {result.chosen_k} (mean silhouette {result.silhouette[result.chosen_k]:.3f})")
     ari = "n/a (not every trial has a ground-truth technique)" if result.ari is None else f"{result.ari:.3f}"
     print(f"ARI vs technique: {ari}")
     print(f"clusters: {out / 'clusters.json'}\nfigure:   {out / 'fig4.png'}")
     return 0
+
+
+def _cluster_source(s: dict) -> tuple[str, str | None, Path]:
+    """The data URI, the split to cluster (``"all"``: every episode; None for JIGSAWS) and the output folder."""
+    if not s["data"]:
+        raise CliError("give the trials with --data DATASET or --data jigsaws:PATH")
+    uri = str(s["data"])
+    jigsaws = uri.startswith("jigsaws:")
+    split = s["split"]
+    if jigsaws and split not in (None, "all"):
+        raise CliError("JIGSAWS has no stored splits: drop --split (every trial of the task folder is clustered)")
+    if split is None:
+        split = None if jigsaws else "train"
+    out = Path(s["out"]) if s["out"] else Path(uri[len("jigsaws:"):] if jigsaws else uri) / "clusters"
+    return uri, split, out
+
+
+def _cluster_config(s: dict, n_trials: int):
+    """The ClusterConfig of the settings; k_max is lowered (with a note) to n_trials - 1."""
+    from stisenet.cluster import DEFAULT_COLUMNS, ClusterConfig
+
+    k_min, k_max = int(s["k_min"]), int(s["k_max"])
+    if k_min < 2:
+        raise CliError(f"--k-min must be >= 2, got {k_min}")
+    if k_min > n_trials - 1:
+        raise CliError(f"--k-min {k_min} needs more trials: {n_trials} trials allow k <= {n_trials - 1}")
+    if k_max > n_trials - 1:
+        print(f"note: --k-max {k_max} lowered to {n_trials - 1} ({n_trials} trials; silhouettes need "
+              "k < n_trials)", file=sys.stderr)
+        k_max = n_trials - 1
+    if k_max < k_min:
+        raise CliError(f"--k-max {k_max} is below --k-min {k_min}")
+    columns = parse_list(s["columns"], str) if isinstance(s["columns"], str) else s["columns"]
+    try:
+        return ClusterConfig(
+            k_range=range(k_min, k_max + 1), target_hz=float(s["hz"]) or None,
+            sakoe_chiba_radius=float(s["radius"]) or None, n_init=int(s["n_init"]), seed=int(s["seed"]),
+            columns=tuple(columns) if columns else DEFAULT_COLUMNS, normalize=s["normalize"])
+    except ValueError as err:
+        raise CliError(f"bad clustering setting: {err}") from None
 
 
 # ------------------------------------------------------------------ stise robustness -------------
@@ -183,6 +195,8 @@ ROBUSTNESS_DEFAULTS = {"runs": None, "sweep": None, "out": None, "reference": No
 
 def add_robustness(sub) -> None:
     """Register ``stise robustness`` on an argparse sub-parser collection."""
+    from stisenet.variants import REFERENCE
+
     p = sub.add_parser("robustness", help="score trained runs on every level of nuisance sweeps",
                        description="Per model, factor and level: accuracy, edit, F1@{10,25,50} (per trial, then "
                                    "mean), corruption error against a reference run (mCE), drift of e1 and e2 "
@@ -191,8 +205,8 @@ def add_robustness(sub) -> None:
     p.add_argument("--runs", help="comma-separated training run folders")
     p.add_argument("--sweep", help="sweep folder (stise sweep), or several, comma-separated")
     p.add_argument("--out", help="output folder")
-    p.add_argument("--reference", help="run folder or name of the CE reference (default: the first 'na' run, "
-                                       "else the first run)")
+    p.add_argument("--reference", help=f"run folder or name of the CE reference (default: the first "
+                                       f"'{REFERENCE}' run, else the first run)")
     p.add_argument("--split", help="evaluate only episodes of this split (default: every episode)")
     p.add_argument("--probe-frames", type=int, help="model frames per trial and level for the probe (default 200)")
     p.add_argument("--folds", type=int, help="probe cross-validation folds (default 5)")
@@ -221,11 +235,43 @@ def _model_names(runs: list[Path]) -> list[str]:
 
 def run_robustness(args) -> int:
     """``stise robustness``: see the module notes."""
-    from eval.representation import codes_from_frames, embed_codes, plot_representation
-    from eval.robustness import evaluate_robustness, plot_accuracy, plot_drift, safe_name
+    from eval.robustness import evaluate_robustness, plot_accuracy, plot_drift
     from stisenet.run import load_run
 
     s = _settings(args, ROBUSTNESS_DEFAULTS, "robustness")
+    runs, sweeps, names, reference = _robustness_inputs(s)
+    device = _device(s["device"])
+    models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
+    result = evaluate_robustness(models, sweeps, reference=reference, split=s["split"],
+                                 probe_frames=int(s["probe_frames"]), folds=int(s["folds"]), seed=int(s["seed"]),
+                                 batch_size=int(s["batch_size"]), progress=_progress_default(args),
+                                 keep_nominal_codes=not s["no_umap"])
+    for name, run in zip(names, runs):
+        result["models"][name]["run"] = str(run.resolve())
+    out = Path(s["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    codes = result.pop("_nominal_codes", {})
+    result["representation"] = {name: _representation(name, result, codes, models[name], s, out) for name in names}
+    _write_json(out / "robustness.json", result)
+    plot_accuracy(result, out / "accuracy.png")
+    drift = plot_drift(result, out / "drift.png")
+    write_resolved(out, "robustness", s | {"runs": [str(r) for r in runs], "sweep": [str(x) for x in sweeps],
+                                           "models": dict(zip(names, (str(r.resolve()) for r in runs))),
+                                           "reference": result["reference"], "device": str(device)})
+    print(f"reference: {result['reference']} ({result['reference_rule']})")
+    for name in names:
+        m = result["summary"][name]
+        clean = (m["clean"] or {}).get("accuracy")
+        print(f"{name}: clean acc {_num(clean)}  perturbed acc {_num(m['perturbed']['accuracy'])}  "
+              f"mCE {_num(m['mce'], 3)}  drift e1/e2 {_num(m['drift_e1'], 3)}/{_num(m['drift_e2'], 3)}  "
+              f"probe e1/e2 {_num(m['probe_e1'])}/{_num(m['probe_e2'])}")
+    print(f"robustness: {out / 'robustness.json'}\nfigures:    {out / 'accuracy.png'}"
+          + (f", {out / 'drift.png'}" if drift is not None else ""))
+    return 0
+
+
+def _robustness_inputs(s: dict) -> tuple[list[Path], list[Path], list[str], str | None]:
+    """The run folders, the sweep folders, the runs' model names and the reference's name, all checked."""
     runs = [Path(r) for r in (parse_list(s["runs"], str) if isinstance(s["runs"], str) else s["runs"] or [])]
     sweeps = [Path(x) for x in (parse_list(s["sweep"], str) if isinstance(s["sweep"], str) else s["sweep"] or [])]
     if not runs:
@@ -250,55 +296,31 @@ def run_robustness(args) -> int:
     for key in ("probe_frames", "folds", "batch_size"):
         if int(s[key]) < (2 if key != "batch_size" else 1):
             raise CliError(f"--{key.replace('_', '-')} is {s[key]}; use a larger number")
+    return runs, sweeps, names, reference
 
-    device = _device(s["device"])
-    models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
-    result = evaluate_robustness(models, sweeps, reference=reference, split=s["split"],
-                                 probe_frames=int(s["probe_frames"]), folds=int(s["folds"]), seed=int(s["seed"]),
-                                 batch_size=int(s["batch_size"]), progress=_progress_default(args),
-                                 keep_nominal_codes=not s["no_umap"])
-    for name, run in zip(names, runs):
-        result["models"][name]["run"] = str(run.resolve())
-    out = Path(s["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    codes = result.pop("_nominal_codes", {})
-    representation = {}
-    for name in names:
-        if s["no_umap"]:
-            representation[name] = {"note": "skipped (--no-umap)"}
-        elif name not in codes:
-            representation[name] = {"note": ("variant 'na' has no e1/e2" if not result["models"][name]["has_codes"]
-                                             else "the first sweep has no nominal level")}
-        else:
-            stem = f"umap_{safe_name(name)}"
-            try:
-                rep = embed_codes(codes_from_frames(codes[name], models[name].state_names, unit=s["umap_unit"],
-                                                    seed=int(s["seed"])), random_state=int(s["seed"]))
-            except ValueError as err:
-                representation[name] = {"note": str(err)}
-                continue
-            title = f"{name} on {Path(result['sweeps'][0]['nominal']).parent.name}/nominal"
-            plot_representation(rep, out / f"{stem}.png", title)
-            _write_json(out / f"{stem}.json", rep.to_dict() | {"figure": f"{stem}.png", "title": title})
-            representation[name] = {"json": f"{stem}.json", "figure": f"{stem}.png", "unit": rep.unit,
-                                    "n_points": rep.n_points, "silhouette": rep.silhouette}
-    result["representation"] = representation
-    _write_json(out / "robustness.json", result)
-    plot_accuracy(result, out / "accuracy.png")
-    drift = plot_drift(result, out / "drift.png")
-    write_resolved(out, "robustness", s | {"runs": [str(r) for r in runs], "sweep": [str(x) for x in sweeps],
-                                           "models": dict(zip(names, (str(r.resolve()) for r in runs))),
-                                           "reference": result["reference"], "device": str(device)})
-    print(f"reference: {result['reference']} ({result['reference_rule']})")
-    for name in names:
-        m = result["summary"][name]
-        clean = (m["clean"] or {}).get("accuracy")
-        print(f"{name}: clean acc {_num(clean)}  perturbed acc {_num(m['perturbed']['accuracy'])}  "
-              f"mCE {_num(m['mce'], 3)}  drift e1/e2 {_num(m['drift_e1'], 3)}/{_num(m['drift_e2'], 3)}  "
-              f"probe e1/e2 {_num(m['probe_e1'])}/{_num(m['probe_e2'])}")
-    print(f"robustness: {out / 'robustness.json'}\nfigures:    {out / 'accuracy.png'}"
-          + (f", {out / 'drift.png'}" if drift is not None else ""))
-    return 0
+
+def _representation(name: str, result: dict, codes: dict, model, s: dict, out: Path) -> dict:
+    """One model's entry of ``representation``: its UMAP of the nominal codes (files in ``out``), or why none."""
+    from eval.representation import codes_from_frames, embed_codes, plot_representation
+    from eval.robustness import safe_name
+
+    if s["no_umap"]:
+        return {"note": "skipped (--no-umap)"}
+    if name not in codes:
+        info = result["models"][name]
+        return {"note": (f"variant {info['variant']!r} has no e1/e2" if not info["has_codes"]
+                         else "the first sweep has no nominal level")}
+    stem = f"umap_{safe_name(name)}"
+    try:
+        rep = embed_codes(codes_from_frames(codes[name], model.state_names, unit=s["umap_unit"], seed=int(s["seed"])),
+                          random_state=int(s["seed"]))
+    except ValueError as err:
+        return {"note": str(err)}
+    title = f"{name} on {Path(result['sweeps'][0]['nominal']).parent.name}/nominal"
+    plot_representation(rep, out / f"{stem}.png", title)
+    _write_json(out / f"{stem}.json", rep.to_dict() | {"figure": f"{stem}.png", "title": title})
+    return {"json": f"{stem}.json", "figure": f"{stem}.png", "unit": rep.unit, "n_points": rep.n_points,
+            "silhouette": rep.silhouette}
 
 
 def _num(value, digits: int = 1) -> str:

@@ -422,30 +422,11 @@ def cluster_trials(trials: Sequence[Trial], config: ClusterConfig | None = None)
     known_technique = all(t is not None for t in techniques)
     inertia, silhouette, labels_by_k, models, ari_by_k = {}, {}, {}, {}, {}
     for k in config.k_range:
-        model = TimeSeriesKMeans(
-            n_clusters=k,
-            metric="dtw",
-            metric_params=metric_params or None,
-            n_init=config.n_init,
-            max_iter=config.max_iter,
-            n_jobs=config.n_jobs,
-            random_state=config.seed,
-        )
-        try:
-            labels = np.asarray(model.fit(dataset).labels_, dtype=np.int64)
-        except EmptyClusterError:
-            labels = None
-        if labels is None or len(np.unique(labels)) != k:
-            raise RuntimeError(
-                f"DTW k-means with k={k} left a cluster empty in every restart; "
-                f"drop k={k} from k_range or add trials"
-            )
-        models[k] = model
-        labels_by_k[k] = labels
-        inertia[k] = float(model.inertia_)
-        silhouette[k] = float(silhouette_score(distances, labels, metric="precomputed"))
+        models[k], labels_by_k[k] = _fit_kmeans(dataset, k, config, metric_params)
+        inertia[k] = float(models[k].inertia_)
+        silhouette[k] = float(silhouette_score(distances, labels_by_k[k], metric="precomputed"))
         if known_technique:
-            ari_by_k[k] = float(adjusted_rand_score(techniques, labels))
+            ari_by_k[k] = float(adjusted_rand_score(techniques, labels_by_k[k]))
     chosen_k = max(config.k_range, key=lambda k: (silhouette[k], -k))
     return ClusterResult(
         trial_ids=tuple(ids),
@@ -460,6 +441,33 @@ def cluster_trials(trials: Sequence[Trial], config: ClusterConfig | None = None)
         sakoe_chiba_radius=radius,
         config=config,
     )
+
+
+def _fit_kmeans(dataset: np.ndarray, k: int, config: ClusterConfig,
+                metric_params: dict) -> tuple[TimeSeriesKMeans, np.ndarray]:
+    """DTW k-means with ``k`` clusters (``config``'s restarts and seed): the model and the labels.
+
+    Raises ``RuntimeError`` when every restart leaves a cluster empty.
+    """
+    model = TimeSeriesKMeans(
+        n_clusters=k,
+        metric="dtw",
+        metric_params=metric_params or None,
+        n_init=config.n_init,
+        max_iter=config.max_iter,
+        n_jobs=config.n_jobs,
+        random_state=config.seed,
+    )
+    try:
+        labels = np.asarray(model.fit(dataset).labels_, dtype=np.int64)
+    except EmptyClusterError:
+        labels = None
+    if labels is None or len(np.unique(labels)) != k:
+        raise RuntimeError(
+            f"DTW k-means with k={k} left a cluster empty in every restart; "
+            f"drop k={k} from k_range or add trials"
+        )
+    return model, labels
 
 
 def plot_elbow_silhouette(result: ClusterResult, path: str | Path, title: str | None = None) -> Path:

@@ -134,23 +134,9 @@ class RunModel(nn.Module):
         """
         if trial.n_frames == 0:
             raise ValueError(f"trial {trial.id!r} has no frames")
-        produced = {"logits", "H"}  # every model gives these; StiseNet variants with E also the codes
-        if getattr(self.model, "E", None) is not None:
-            produced |= {"e1", "e2", "recon", "f1", "f2"}
-        if getattr(self.model, "D", None) is not None:
-            produced.add("d_logits")
-        unknown = [k for k in keys if k not in produced]
-        if unknown:
-            raise ValueError(f"a {self.model.config.variant!r} model has no output {unknown}; "
-                             f"it gives {sorted(produced)}")
+        self._check_outputs(keys)
         device = next(self.parameters()).device
-        seq = self.spec.encode(trial, images=False)
-        inputs = {k: torch.from_numpy(seq[k]).to(device) for k in ("kin", "evt") if k in seq}
-        if "vis" in self.spec.modalities:
-            features = compute_visual_features([trial], self.spec, self.model.frame_features,
-                                               batch_size=batch_size, device=device)
-            inputs["vis_features"] = features[trial.id].to(device)
-        n = len(seq["state"])
+        inputs, n = self._sequence(trial, batch_size, device)
         length = min(self.model.config.t_obs, n)
         offset = length - 1 if self.model.config.causal else length // 2
         starts = np.clip(np.arange(n) - offset, 0, n - length)  # window start of every model frame
@@ -163,6 +149,30 @@ class RunModel(nn.Module):
             return out
         frame = model_frame_of(trial.n_frames, trial.meta["fps"], self.spec.fps)
         return {k: v[frame] for k, v in out.items()}
+
+    def _check_outputs(self, keys: tuple[str, ...]) -> None:
+        """Raise unless the model produces every one of ``keys``."""
+        produced = {"logits", "H"}  # every model gives these; StiseNet variants with E also the codes
+        if getattr(self.model, "E", None) is not None:
+            produced |= {"e1", "e2", "recon", "f1", "f2"}
+        if getattr(self.model, "D", None) is not None:
+            produced.add("d_logits")
+        unknown = [k for k in keys if k not in produced]
+        if unknown:
+            raise ValueError(f"a {self.model.config.variant!r} model has no output {unknown}; "
+                             f"it gives {sorted(produced)}")
+
+    def _sequence(self, trial: Trial, batch_size: int,
+                  device: torch.device) -> tuple[dict[str, torch.Tensor], int]:
+        """The whole trial at the model rate as model inputs (``kin``/``evt``, the visual trunk's
+        ``vis_features``), and its number of model frames."""
+        seq = self.spec.encode(trial, images=False)
+        inputs = {k: torch.from_numpy(seq[k]).to(device) for k in ("kin", "evt") if k in seq}
+        if "vis" in self.spec.modalities:
+            features = compute_visual_features([trial], self.spec, self.model.frame_features,
+                                               batch_size=batch_size, device=device)
+            inputs["vis_features"] = features[trial.id].to(device)
+        return inputs, len(seq["state"])
 
 
 def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
