@@ -302,7 +302,7 @@ PROTOCOLS: dict[str, str] = {
     "louo": "leave one surgeon out",
     "kfold": "k folds over the trials (k, seed)",
     "held_out_technique": "one split per technique",
-    "held_out_nuisance": "train inside a nuisance range, test outside it (factor, test_range)",
+    "held_out_nuisance": "test inside a nuisance range, train outside it (factor, test_range)",
 }
 
 
