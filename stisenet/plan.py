@@ -242,7 +242,7 @@ train_split, val_split, seed, batch_size, image_size, num_workers, users, progre
         "clusters_file": str(Path(clusters).resolve()) if labels is not None else None,
         "max_steps": max_steps, "device": str(device), "progress": progress,
     }
-    _check_same_run(out, resolved, train_config, source)
+    _check_run(out, resolved, train_config, source)
     return TrainingPlan(out, train_config, source.train, source.val, max_steps, device, pretrain, unet_path,
                         resolved, progress)
 
@@ -523,8 +523,9 @@ def _read_clusters(path: Path, train_trials: list[Trial]) -> dict[str, int]:
     return {k: int(v) for k, v in d.items()}
 
 
-def _check_same_run(out: Path, resolved: dict, config: TrainConfig, source: _Source) -> None:
-    """Refuse trials too short for the model, and an ``out`` that holds another run (the plan's or the trainer's)."""
+def _check_run(out: Path, resolved: dict, config: TrainConfig, source: _Source) -> None:
+    """Refuse trials too short for the model, data the trainer would refuse, and an ``out`` that holds
+    another run (by :data:`PLAN_FILE` or by the trainer's config.json)."""
     from stisenet.distributed import world_size
     from stisenet.runconfig import ResolvedRun, check_same_run
     from stisenet.train import CONFIG_FILE
