@@ -1,7 +1,10 @@
-"""The two file idioms every package here shares: strict dataclass construction and atomic writes.
+"""The file idioms every package here shares: strict dataclass construction, atomic writes, and bad data.
 
 One copy of each, so a config class, the dataset writer, the trainer and the report all refuse
 unknown keys with the same kind of message and never leave a half-written file behind.
+:class:`DataError` is the one error for stored data that cannot be used (a corrupt chunk, a
+missing array, a truncated checkpoint, ...); :func:`removed_on_error` takes back an output
+folder that a command created when such an error stops it before it saved anything worth keeping.
 
 Examples
 --------
@@ -24,11 +27,20 @@ ValueError: Point got unknown key(s) ['z']; remove them (known: x, y)
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+
+
+class DataError(ValueError):
+    """Stored data that cannot be used: the message is one line naming the file and the fix.
+
+    Raised where data is read (datasets, JIGSAWS and generic files, checkpoints, sweeps); the
+    ``stise`` command line reports it as ``stise VERB: error: <message>`` with exit status 2.
+    """
 
 
 def strict_from_dict(cls, d: Mapping, where: str, error: type[Exception] = ValueError):
@@ -82,3 +94,41 @@ def atomic_write(path: str | Path, write: Callable[[Path], object]) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically; see :func:`atomic_write`."""
     atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+@contextlib.contextmanager
+def removed_on_error(folder: str | Path, keep: Callable[[Path], bool] = lambda folder: False,
+                     errors: tuple[type[BaseException], ...] = (DataError,)) -> Iterator[Path]:
+    """Remove ``folder`` when the block raises one of ``errors``, if the block created it.
+
+    A folder that existed with contents before the block is left alone (it holds earlier work),
+    and so is one for which ``keep(folder)`` holds when the error arrives (e.g. it has a first
+    checkpoint: the work is resumable); one that existed empty is emptied again. Any other
+    exception leaves the folder as it is.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> out = Path(tempfile.mkdtemp()) / "run"
+    >>> try:
+    ...     with removed_on_error(out):
+    ...         out.mkdir()
+    ...         raise DataError("bad chunk")
+    ... except DataError:
+    ...     pass
+    >>> out.exists()
+    False
+    """
+    folder = Path(folder)
+    existed = folder.exists()
+    fresh = not existed or (folder.is_dir() and not any(folder.iterdir()))
+    try:
+        yield folder
+    except errors:
+        if fresh and folder.is_dir() and not keep(folder):
+            if existed:  # the user's empty folder: emptied again, not removed
+                for child in folder.iterdir():
+                    shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+            else:
+                shutil.rmtree(folder, ignore_errors=True)
+        raise

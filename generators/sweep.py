@@ -19,6 +19,7 @@ import os
 from pathlib import Path
 
 from generators.dataset import DatasetSpec, SpecError, write_dataset
+from generators.fileio import DataError
 
 
 def _label(value) -> str:
@@ -100,10 +101,47 @@ def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, 
 
 
 def load_sweep(path: str | Path) -> dict:
-    """Read ``sweep.json``; dataset paths are returned absolute."""
+    """Read ``sweep.json``, checking the sweep is whole; dataset paths are returned absolute.
+
+    Raises
+    ------
+    DataError
+        ``sweep.json`` is unreadable, a level's dataset folder (or its ``dataset.json``) is
+        missing, or a level lacks episodes another level has (a sweep interrupted before that
+        level was finished): the message names the level's folder and says to rerun the sweep.
+    """
+    from generators.dataset import read_json
+
     path = Path(path)
-    manifest = json.loads((path / "sweep.json").read_text())
-    for level in manifest["levels"]:
-        level["dataset"] = str(path / level["dataset"])
+    manifest = read_json(path / "sweep.json", DataError, "sweep manifest")
+    levels = manifest.get("levels") if isinstance(manifest, dict) else None
+    if not isinstance(levels, list) or not all(isinstance(lv, dict) and "dataset" in lv for lv in levels):
+        raise DataError(f"{path / 'sweep.json'} lists no levels (no \"levels\": [{{\"dataset\": ...}}]); "
+                        f"rerun `stise sweep --out {path}` to rewrite it")
+    first = None
+    for level in levels:
+        folder = path / level["dataset"]
+        if not (folder / "dataset.json").is_file():
+            raise DataError(f"{folder}: level {level['dataset']!r} of the sweep {path} is missing; rerun the same "
+                            f"`stise sweep` command to finish the sweep")
+        ids = _episode_ids(folder)
+        if first is None:
+            first = (folder, ids)
+        elif ids != first[1]:
+            lacking, where = (first[1] - ids, folder) if first[1] - ids else (ids - first[1], first[0])
+            raise DataError(f"{where}: level of the sweep {path} lacks episode(s) {sorted(lacking)[:3]} that "
+                            f"another level has; rerun the same `stise sweep` command to finish the sweep")
+        level["dataset"] = str(folder)
     return manifest
 
+
+def _episode_ids(dataset: Path) -> set[str]:
+    """The episode ids of a dataset's index.jsonl (a torn line from a kill is ignored, as the writer does)."""
+    index = dataset / "index.jsonl"
+    ids = set()
+    for line in (index.read_text().splitlines() if index.is_file() else []):
+        try:
+            ids.add(json.loads(line)["id"])
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return ids

@@ -15,6 +15,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
 
+from generators.fileio import DataError  # noqa: E402
 from stisebench.common import CliError, parse_list, write_resolved  # noqa: E402
 
 
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ValueError, FileNotFoundError, PermissionError) as e:
+    except (CliError, DataError, ValueError, FileNotFoundError, PermissionError) as e:  # DataError: bad stored data
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"stise {args.verb}: error: {msg}", file=sys.stderr)
         return 2

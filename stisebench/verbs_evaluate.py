@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stisebench.common import CliError, load_config, parse_list, write_resolved
+from stisebench.common import CliError, guard_output, load_config, parse_list, run_has_checkpoint, write_resolved
 
 
 def add_evaluate(sub) -> None:
@@ -29,6 +29,13 @@ def add_evaluate(sub) -> None:
     p.set_defaults(func=_evaluate)
 
 
+def _any_run_checkpoint(out: Path) -> bool:
+    """Whether one of the protocol's runs has a checkpoint (then the folder is resumable work, and kept)."""
+    runs = out / "runs"
+    return runs.is_dir() and any(run_has_checkpoint(run) for split in runs.iterdir() for run in split.glob("*"))
+
+
+@guard_output(keep=_any_run_checkpoint)  # bad data: no half-made output folder
 def _evaluate(args) -> int:
     from eval.evaluate import evaluate, make_splits
     from stisenet.data import open_dataset

@@ -61,7 +61,8 @@ import json
 import os
 from pathlib import Path
 
-from stisebench.common import CliError, load_config, write_resolved
+from stisebench.common import (CliError, check_run_checkpoint, guard_output, load_config, run_has_checkpoint,
+                               write_resolved)
 
 VERB = "train"
 DEFAULT_MAX_STEPS = 1000
@@ -122,6 +123,7 @@ def _add_train_arguments(p) -> None:
 
 # ------------------------------------------------------------------ the verb --------------------
 
+@guard_output(keep=run_has_checkpoint, check=check_run_checkpoint)  # bad data: no half-made run folder
 def run_train(args) -> int:
     """Run ``stise train`` for parsed ``args``; bad input raises :class:`CliError` before anything is written."""
     plan = _plan(args)

@@ -35,10 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from generators.fileio import DataError
 from stisenet.trial import Trial
 
 
-class GenericFormatError(ValueError):
+class GenericFormatError(DataError):
     """A file of the generic layout is malformed; the message names the file and the line."""
 
 
@@ -48,7 +49,8 @@ def _rows(path: Path) -> tuple[list[str], list[list[str]]]:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     if not rows:
-        raise GenericFormatError(f"{path}, line 1: empty file (a header row is required)")
+        raise GenericFormatError(f"{path}, line 1: empty file; write its header row (and one row per "
+                                 f"{'state span' if path.name == 'states.csv' else 'frame'})")
     return [c.strip() for c in rows[0]], rows[1:]
 
 
@@ -62,6 +64,10 @@ def _floats(path: Path, width: int | None = None) -> tuple[list[str], np.ndarray
             out[n - 2] = [float(v) for v in row]
         except ValueError:
             raise GenericFormatError(f"{path}, line {n}: a value is not a number") from None
+        if not np.isfinite(out[n - 2]).all():
+            column = int(np.flatnonzero(~np.isfinite(out[n - 2]))[0])
+            raise GenericFormatError(f"{path}, line {n}: non-finite value {row[column].strip()!r} in column "
+                                     f"{header[column]!r}; replace it with a number")
     return header, out
 
 
@@ -125,7 +131,8 @@ def read_generic(root: str | Path) -> list[Trial]:
             except ValueError:
                 raise GenericFormatError(f"{tdir / 'states.csv'}, line {m}: start and end must be integers") from None
             if not 0 <= a <= b < T:
-                raise GenericFormatError(f"{tdir / 'states.csv'}, line {m}: frames {a}..{b} outside 0..{T - 1}")
+                raise GenericFormatError(f"{tdir / 'states.csv'}, line {m}: frames {a}..{b} outside the trial's "
+                                         f"0..{T - 1}; correct the span (0-based, end inclusive)")
             if name.strip() not in lookup:
                 raise GenericFormatError(f"{tdir / 'states.csv'}, line {m}: unknown state {name!r}")
             state[a:b + 1] = lookup[name.strip()]

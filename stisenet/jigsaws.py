@@ -48,6 +48,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from generators.fileio import DataError
 from stisenet.trial import Trial
 
 __all__ = [
@@ -121,7 +122,7 @@ _TRIAL_NAME = re.compile(r"(?P<task>.+)_(?P<user>[A-Z])(?P<repetition>\d{3})")
 _META_FIELDS = 3 + len(GRS_ITEMS)
 
 
-class JigsawsFormatError(ValueError):
+class JigsawsFormatError(DataError):
     """A JIGSAWS file that does not follow the format.
 
     Parameters
@@ -131,7 +132,7 @@ class JigsawsFormatError(ValueError):
     line : int
         1-based line number of the problem.
     problem : str
-        What is wrong, in a few words.
+        What is wrong, in a few words (and, after a semicolon, the fix where it is not plain).
 
     Examples
     --------
@@ -184,7 +185,7 @@ def _read_kinematics(path: Path) -> np.ndarray:
         row, column = (int(i) for i in bad[0])
         raise JigsawsFormatError(
             path, row + 1, f"non-finite value {rows[row][column]!r} in column {column + 1} "
-            f"({KINEMATICS_COLUMNS[column]})"
+            f"({KINEMATICS_COLUMNS[column]}); replace it with a number"
         )
     return values.astype(np.float32)
 
@@ -213,7 +214,8 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
             raise JigsawsFormatError(path, number, f"start {start} > end {end}")
         if start < 1 or end > n_frames:
             raise JigsawsFormatError(
-                path, number, f"frames {start}-{end} outside the kinematics' frames 1-{n_frames}"
+                path, number, f"frames {start}-{end} outside the kinematics' frames 1-{n_frames}; "
+                "correct the line's frame numbers (1-based, as in the kinematics file)"
             )
         taken = np.flatnonzero(source_line[start - 1 : end])
         if taken.size:
@@ -225,7 +227,8 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
         source_line[start - 1 : end] = number
         n_spans += 1
     if n_spans == 0:
-        raise JigsawsFormatError(path, 1, "empty transcription file")
+        raise JigsawsFormatError(path, 1, "empty transcription file; write its 'start end gesture' lines, "
+                                 "or delete it to read the trial as unlabelled")
     return state
 
 

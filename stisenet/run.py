@@ -27,13 +27,14 @@ windows read its features.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from generators.dataset import read_json
+from generators.fileio import DataError
 from stisenet.train import (
     CHECKPOINT_DIR,
     CONFIG_FILE,
@@ -187,7 +188,7 @@ def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
     config_file = run_dir / CONFIG_FILE
     if not config_file.is_file():
         raise FileNotFoundError(f"{run_dir} is not a training run: it has no {CONFIG_FILE}")
-    run_config = json.loads(config_file.read_text())
+    run_config = read_json(config_file, DataError, "run config")
     model = build_model(TrainConfig.from_dict(run_config["train"]).model)
     model.load_state_dict(load_checkpoint(checkpoint or run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT)["model"])
     run = RunModel(model, InputSpec.from_dict(run_config["inputs"]), run_config).to(device)

@@ -68,6 +68,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm.auto import tqdm
 
+from generators.fileio import DataError
+from stisenet.checkpoint import CHECKPOINT_FIX, read_torch_file
 from stisenet.config import StiseNetConfig
 from stisenet.losses import masked_cross_entropy
 from stisenet.model import StiseNet
@@ -377,9 +379,9 @@ def load_checkpoint(path: str | Path) -> dict:
         ``format_version``, ``step`` (updates done), ``world_size``, ``model`` (state_dict),
         ``optimizer`` (``ScheduledAdversarialOptimizer.state_dict``), ``rng`` (one entry per rank).
     """
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    if checkpoint.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path} is not a format-{FORMAT_VERSION} StiseNet checkpoint")
+    checkpoint = read_torch_file(path)  # a truncated or corrupt file is a DataError naming it
+    if not isinstance(checkpoint, dict) or checkpoint.get("format_version") != FORMAT_VERSION:
+        raise DataError(f"{path} is not a format-{FORMAT_VERSION} StiseNet checkpoint; {CHECKPOINT_FIX}")
     return checkpoint
 
 

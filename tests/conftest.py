@@ -1,5 +1,6 @@
 """Shared fixtures. Rendering is headless (MUJOCO_GL=egl unless set)."""
 
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -16,3 +17,19 @@ JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE", REPO.parent / "shar
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Path:
+    """A dataset of ours for training tests: 6 one-throw episodes at 32x32 with rgb and mask
+    (4 train, 1 val, 1 test). Shared by every module: read it, or copy it before changing it."""
+    from generators.dataset import load_spec, write_dataset
+
+    spec = load_spec(preset="tiny", overrides={
+        "trials": {"per_combination": 2}, "image": {"width": 32, "height": 32, "modalities": ["rgb", "mask"]},
+        "splits": {"by": "random", "val": 0.2, "test": 0.2}})
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    write_dataset(spec, out, progress=False)
+    splits = [json.loads(line)["split"] for line in (out / "index.jsonl").read_text().splitlines()]
+    assert sorted(splits) == ["test", "train", "train", "train", "train", "val"]
+    return out

@@ -1,7 +1,7 @@
 """``stise train`` end to end on a small generated dataset, and the U-Net pre-training.
 
-One module-scoped dataset (6 one-throw episodes at 32x32: 4 train, 1 val, 1 test) serves every
-test. The verb is driven through a parser built here with ``add_train`` (the same function the
+One dataset (conftest's ``small_dataset``: 6 one-throw episodes at 32x32, 4 train, 1 val, 1 test)
+serves every test. The verb is driven through a parser built here with ``add_train`` (the same function the
 ``stise`` CLI registers), so these tests do not depend on the CLI's verb list; the one test that
 goes through ``stisebench.cli.main`` registers the verb itself while the CLI does not.
 """
@@ -38,17 +38,8 @@ CONFIG = {"batch_size": 8, "stride": 2, "model": MODEL,
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    from generators.dataset import load_spec, write_dataset
-
-    spec = load_spec(preset="tiny", overrides={
-        "trials": {"per_combination": 2}, "image": {"width": 32, "height": 32, "modalities": ["rgb", "mask"]},
-        "splits": {"by": "random", "val": 0.2, "test": 0.2}})
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    write_dataset(spec, out, progress=False)
-    splits = [json.loads(line)["split"] for line in (out / "index.jsonl").read_text().splitlines()]
-    assert sorted(splits) == ["test", "train", "train", "train", "train", "val"]
-    return out
+def dataset(small_dataset) -> Path:
+    return small_dataset  # conftest's: 6 episodes at 32x32, splits 4 train, 1 val, 1 test (checked there)
 
 
 @pytest.fixture(scope="module")
