@@ -650,7 +650,8 @@ def prepare_output(out: Path, header: dict) -> None:
                 raise SpecError(f"{out} was written by generator {old.get('generator_version')}, this is "
                                 f"{header['generator_version']}: resuming would mix the two; choose another --out "
                                 f"or delete it")
-        elif any(out.iterdir()):
+        elif any(p.name != ".dataset.json.tmp" and not (p.name == "episodes" and not any(p.iterdir()))
+                 for p in out.iterdir()):  # what a kill inside this function leaves is resumed
             raise SpecError(f"{out} is not empty and holds no dataset; choose an empty or new --out")
     else:
         parent = out.resolve().parent

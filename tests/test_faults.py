@@ -326,3 +326,20 @@ def test_sigkill_during_evaluate_then_rerun_equals_an_uninterrupted_run(small_da
     for name in ("scores.json", "log.jsonl"):
         for run in sorted((evaluation / "runs").glob("*/*")):
             assert (out / run.relative_to(evaluation) / name).read_bytes() == (run / name).read_bytes(), run
+
+
+def test_what_a_kill_leaves_before_the_header_is_resumed(tmp_path):
+    """A kill between making ``episodes/`` and renaming the header into place (a sweep moving on to its
+    next level) leaves an empty ``episodes/`` and ``.dataset.json.tmp``: the rerun takes the folder."""
+    from generators.dataset import SpecError, dataset_header, load_spec, prepare_output
+
+    header = dataset_header(load_spec(preset="tiny"))
+    out = tmp_path / "level"
+    (out / "episodes").mkdir(parents=True)
+    (out / ".dataset.json.tmp").write_text('{"format_ver')
+    prepare_output(out, header)
+    assert json.loads((out / "dataset.json").read_text()) == json.loads(json.dumps(header))
+    other = tmp_path / "other"
+    (other / "episodes" / "ep00000").mkdir(parents=True)  # an episode without a header is someone else's
+    with pytest.raises(SpecError, match="holds no dataset"):
+        prepare_output(other, header)

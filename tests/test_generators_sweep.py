@@ -1,11 +1,18 @@
 """One-factor sweeps, the Rerun view and the video export."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
+from conftest import REPO
 from generators.dataset import SpecError, load_spec
+from generators.fileio import DataError
 from generators.sweep import load_sweep, run_sweep
 from stisebench.cli import main
 from stisenet.data import open_dataset
@@ -60,6 +67,38 @@ def test_other_nuisance_values_are_identical_across_levels(sweeps):
         for r in recs[1:]:
             assert {k: r[k] for k in keys} == {k: recs[0][k] for k in keys}
     assert [r[0]["light.intensity"] for r in index] == [1.0, 0.5, 1.5]
+
+
+def test_sigkill_during_a_sweep_then_rerun_equals_an_uninterrupted_one(sweeps, tmp_path):
+    """kill -9 once the nominal level is finished: the sweep reads as unfinished (naming the level), and
+    rerunning the same command gives the fixture's uninterrupted levels, array for array (a level's
+    dataset depends on the spec and its value only, so one level of the fixture's two is enough)."""
+    light, _ = sweeps
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(ONE_EPISODE))
+    out = tmp_path / "light"
+    cmd = [sys.executable, "-m", "stisebench.cli", "sweep", "--preset", "tiny", "--config", str(spec), "--out",
+           str(out), "--factor", "light.intensity", "--levels", "0.5", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "nominal" / "episodes" / "ep00000").is_dir():
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "light.intensity=0.5" / "episodes" / "ep00000").exists(), "the kill came too late"
+    with pytest.raises(DataError, match=r"light\.intensity=0\.5.*rerun the same `stise sweep` command"):
+        load_sweep(out)
+    subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+    again = load_sweep(out)
+    assert again["base_spec"] == light["base_spec"]
+    assert [lv["dataset"].rsplit("/", 1)[1] for lv in again["levels"]] == ["nominal", "light.intensity=0.5"]
+    for whole, rerun in zip(light["levels"][:2], again["levels"]):
+        a, b = arrays(whole["dataset"]), arrays(rerun["dataset"])
+        assert a.keys() == b.keys()
+        for eid in a:
+            assert a[eid].keys() == b[eid].keys()
+            for key in a[eid]:
+                assert a[eid][key].tobytes() == b[eid][key].tobytes(), (rerun["dataset"], key)
 
 
 def test_bad_sweeps_are_refused_before_writing(tmp_path):

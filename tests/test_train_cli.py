@@ -11,6 +11,11 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +31,7 @@ from stisenet.train import load_checkpoint
 from stisenet.unet import PAPER_CLASSES, UNet
 from stisenet.windows import WindowDataset
 
-from conftest import JIGSAWS_SAMPLE
+from conftest import JIGSAWS_SAMPLE, REPO
 
 torch.set_num_threads(1)
 
@@ -215,6 +220,32 @@ def test_rerun_resumes_and_a_split_run_equals_a_straight_one(dataset, config_fil
     run(tmp_path / "split", 12)
     assert (tmp_path / "split" / "checkpoints" / "last.pt").read_bytes() == before
     assert (tmp_path / "split" / "log.jsonl").read_text() == log
+
+
+def test_sigkill_then_rerun_equals_an_uninterrupted_run(kin_run, dataset, tmp_path):
+    """kill -9 as soon as the first checkpoint (step 20 of 200) is on disk; rerunning the same command ends
+    where the uninterrupted ``kin_run`` did: the same log lines and bit-identical weights."""
+    config = tmp_path / "train.json"
+    config.write_text(json.dumps({**CONFIG, "ckpt_every": 20}))  # an operational field: the same run
+    out = tmp_path / "killed"
+    argv = [str(a) for a in ("--data", dataset, "--variant", "stisenet", "--out", out, "--max-steps", 200,
+                             "--modalities", "kin,evt", "--config", config, "--no-progress")]
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # one thread, as in this process: the same floats
+    proc = subprocess.Popen([sys.executable, "-m", "stisebench.cli", "train", *argv], env=env, cwd=REPO,
+                            start_new_session=True, stdout=subprocess.DEVNULL)
+    checkpoint = out / "checkpoints" / "last.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline and not checkpoint.exists():
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert load_checkpoint(checkpoint)["step"] < 200, "the kill came too late to interrupt anything"
+    assert stise_train(*argv) == 0
+    for name in ("log.jsonl", "val.jsonl"):
+        assert (out / name).read_text() == (kin_run / name).read_text(), name
+    a = load_checkpoint(kin_run / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(checkpoint)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 # (d) bad input: one-line errors, nothing written -------------------------------------------------
