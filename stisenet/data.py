@@ -35,16 +35,15 @@ from pathlib import Path
 
 import numpy as np
 
-from generators.dataset import read_header  # the dataset format's owner checks its header
+from generators.dataset import IMAGE_ARRAYS, read_header  # the dataset format's owner checks its header
 from generators.fileio import DataError
 from stisenet.trial import Trial
 
 #: The former name of :class:`~generators.fileio.DataError` here (a dataset missing, corrupt or of another version).
 DatasetError = DataError
-#: Arrays the reader needs in every episode; image arrays are needed where meta.json lists them.
+#: Arrays the reader needs in every episode; image arrays (IMAGE_ARRAYS, every chunk of which the writer
+#: stores) are needed where meta.json lists them.
 PER_FRAME_ARRAYS = ("kinematics", "state", "events")
-#: Arrays whose every chunk the writer stores (so a missing chunk file is a fault, not fill value).
-IMAGE_ARRAYS = ("rgb", "mask", "depth")
 
 
 class Dataset(Sequence):
@@ -86,7 +85,7 @@ class Dataset(Sequence):
             return zarr.open_group(str(path), mode="r")
         except Exception as e:  # zarr raises several types for a broken store
             raise DataError(f"episode {episode_id}: cannot open {path} ({_first_line(e)}); regenerate it "
-                               f"(delete the episode folder and rerun stise generate)") from None
+                            f"(delete the episode folder and rerun stise generate)") from None
 
     def _trial(self, rec: dict) -> Trial:
         eid = rec["id"]
@@ -94,12 +93,12 @@ class Dataset(Sequence):
         meta_path = folder / "meta.json"
         if not meta_path.exists():
             raise DataError(f"episode {eid} is listed in index.jsonl but {meta_path} is missing; "
-                               f"rerun stise generate on the same spec to repair the dataset")
+                            f"rerun stise generate on the same spec to repair the dataset")
         try:
             meta = json.loads(meta_path.read_text())
         except json.JSONDecodeError as e:
             raise DataError(f"{meta_path} is not valid JSON (line {e.lineno}: {e.msg}); "
-                               f"{_regenerate(folder)}") from None
+                            f"{_regenerate(folder)}") from None
         g = self.arrays(eid)
         keys = _check_arrays(g, folder, self.header, meta)
         kin = _read(g, "kinematics", folder)
@@ -138,11 +137,11 @@ def _check_arrays(group, folder: Path, header: dict, meta: dict) -> set[str]:
         want = schema[name]
         if array.dtype != np.dtype(want["dtype"]):
             raise DataError(f"{folder / 'data.zarr' / name}: dtype {array.dtype}, the schema in dataset.json "
-                               f"says {want['dtype']}; {_regenerate(folder)}")
+                            f"says {want['dtype']}; {_regenerate(folder)}")
         shape = _schema_shape(want["shape"], dims)
         if shape is not None and tuple(array.shape) != shape:
             raise DataError(f"{folder / 'data.zarr' / name}: shape {tuple(array.shape)}, the schema in "
-                               f"dataset.json says {want['shape']} = {shape}; {_regenerate(folder)}")
+                            f"dataset.json says {want['shape']} = {shape}; {_regenerate(folder)}")
         if name in IMAGE_ARRAYS:
             absent = next((f for f in _chunk_files(array, folder / "data.zarr" / name) if not f.is_file()), None)
             if absent is not None:
@@ -178,7 +177,9 @@ def _read(group, name: str, folder: Path) -> np.ndarray:
     array = group[name]
     try:
         return np.asarray(array[:])
-    except Exception:  # the codecs raise RuntimeError, ValueError ... for a cut or overwritten chunk
+    except MemoryError:
+        raise
+    except Exception:  # the codecs raise RuntimeError, ValueError ... for a cut or overwritten chunk: find it
         pass
     step = array.chunks[0]
     files = _chunk_files(array, folder / "data.zarr" / name)
@@ -193,16 +194,17 @@ def _read(group, name: str, folder: Path) -> np.ndarray:
 
 
 def _check_values(kin: np.ndarray, state: np.ndarray, folder: Path, n_states: int) -> None:
+    """Refuse non-finite kinematics and state ids outside ``-1 .. n_states - 1``, naming the first."""
     bad = np.argwhere(~np.isfinite(kin))
     if bad.size:
         frame, column = (int(i) for i in bad[0])
         raise DataError(f"{folder / 'data.zarr' / 'kinematics'}: non-finite value {kin[frame, column]} at frame "
-                           f"{frame}, column {column}; {_regenerate(folder)}")
+                        f"{frame}, column {column}; {_regenerate(folder)}")
     outside = np.flatnonzero((state < -1) | (state >= n_states))
     if outside.size:
         frame = int(outside[0])
         raise DataError(f"{folder / 'data.zarr' / 'state'}: state id {state[frame]} at frame {frame} is outside "
-                           f"-1..{n_states - 1}; {_regenerate(folder)}")
+                        f"-1..{n_states - 1}; {_regenerate(folder)}")
 
 
 def _first_line(e: BaseException) -> str:
@@ -240,7 +242,8 @@ def open_dataset(uri: str | Path, *, split: str | Sequence[str] | None = None,
     ------
     DataError
         Missing folder, missing or unreadable ``dataset.json``, another format version, an index
-        line whose episode is missing, or an unknown filter field.
+        line whose episode is missing, or an unknown filter field; taking a trial raises it for a
+        broken episode (see the module notes).
     """
     uri = str(uri)
     if uri.startswith("jigsaws:"):
@@ -261,7 +264,7 @@ def open_dataset(uri: str | Path, *, split: str | Sequence[str] | None = None,
     for rec in index:
         if not (root / "episodes" / rec["id"]).is_dir():
             raise DataError(f"index.jsonl lists episode {rec['id']} but episodes/{rec['id']} is missing; "
-                               f"rerun stise generate on the same spec to repair the dataset")
+                            f"rerun stise generate on the same spec to repair the dataset")
     index = _select(index, split, where)
     return Dataset(root, header, index)
 
