@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import argparse
 
-from stisebench.common import CliError, load_config
+from stisebench.common import CliError, check_run_checkpoint, guard_output, load_config, run_has_checkpoint
 from stisenet.plan import DEFAULT_MAX_STEPS, MAX_IMAGE_SIZE
 from stisenet.variants import describe
 
@@ -117,6 +117,7 @@ def add_train_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+@guard_output(keep=run_has_checkpoint, check=check_run_checkpoint)  # bad data: no half-made run folder
 def run_train(args, config: dict | None = None) -> int:
     """Run ``stise train`` for parsed ``args``; bad input raises :class:`CliError` before anything is written.
 
