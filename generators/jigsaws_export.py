@@ -63,10 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
-import shutil
-import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +71,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from generators.export_common import Episode, ExportError, check_out, episode_arrays, open_episodes, write_folder
 from generators.states import to_jigsaws
 from sim.recorder import MANIPULATOR_FIELDS, manipulator_columns
 
@@ -109,10 +107,6 @@ _N = len(MANIPULATOR_FIELDS)  # 19
 _POS, _ROT, _VEL, _ANG, _GRIP = slice(0, 3), slice(3, 12), slice(12, 15), slice(15, 18), 18
 _TASK_NAME = re.compile(r"[A-Za-z][A-Za-z0-9]*(_[A-Za-z0-9]+)*")
 _EPS = 1e-9
-
-
-class ExportError(ValueError):
-    """The dataset or the output folder cannot be used; the one-line message says how to fix it."""
 
 
 # -- the teleoperation mapping ---------------------------------------------------------------------
@@ -286,76 +280,12 @@ def skill_level(speed: float) -> str:
 
 # -- reading the dataset ---------------------------------------------------------------------------
 
-@dataclass
-class _Episode:
-    id: str
-    meta: dict
-    path: Path
-
-
-def _open_dataset(data: Path) -> tuple[dict, list[_Episode]]:
-    from generators.dataset import read_header
-
-    header = read_header(data, ExportError)
-    columns = header.get("kinematics_columns", [])
-    missing = [c for c in PSM_COLUMNS if c not in columns]
+def _open_dataset(data: Path) -> tuple[dict, list[Episode]]:
+    header, episodes = open_episodes(data)
+    missing = [c for c in PSM_COLUMNS if c not in header.get("kinematics_columns", [])]
     if missing:
         raise ExportError(f"{data}: kinematics lack the PSM columns {missing[:3]}...; not exportable")
-    index_path = data / "index.jsonl"
-    ids = []
-    if index_path.is_file():
-        for n, line in enumerate(index_path.read_text().splitlines(), 1):
-            if line.strip():
-                try:
-                    ids.append(json.loads(line)["id"])
-                except (json.JSONDecodeError, KeyError, TypeError):
-                    raise ExportError(f"{index_path}, line {n}: not an index record; "
-                                      f"rerun stise generate to rebuild it") from None
-    if not ids:
-        raise ExportError(f"{data} holds no finished episodes; run stise generate on it first")
-    episodes = []
-    for eid in sorted(ids):
-        path = data / "episodes" / eid
-        meta_path = path / "meta.json"
-        if not meta_path.is_file() or not (path / "data.zarr").exists():
-            raise ExportError(f"episode {eid} is listed in index.jsonl but incomplete on disk; "
-                              f"rerun stise generate on the same spec to repair the dataset")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError:
-            raise ExportError(f"{meta_path} is corrupt; regenerate episode {eid}") from None
-        for key in ("surgeon", "fps"):
-            if key not in meta:
-                raise ExportError(f"{meta_path} lacks {key!r}; regenerate episode {eid}")
-        episodes.append(_Episode(eid, meta, path))
     return header, episodes
-
-
-def _arrays(ep: _Episode):
-    import zarr
-
-    try:
-        g = zarr.open_group(str(ep.path / "data.zarr"), mode="r")
-        keys = set(g.array_keys())
-    except Exception as e:  # zarr raises several types for a broken store
-        raise ExportError(f"episode {ep.id}: cannot open its data.zarr ({e}); regenerate it") from None
-    for key in ("kinematics", "state"):
-        if key not in keys:
-            raise ExportError(f"episode {ep.id}: array {key!r} missing from data.zarr; regenerate it")
-    return g, keys
-
-
-def _check_out(out: Path) -> None:
-    if out.exists():
-        if not out.is_dir():
-            raise ExportError(f"output {out} exists and is not a folder; choose another --out")
-        if any(out.iterdir()):
-            raise ExportError(f"output {out} exists and is not empty; choose a new or empty --out")
-    parent = out.resolve().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise ExportError(f"cannot create {out}: {parent} is not writable; choose another --out")
 
 
 # -- writing ---------------------------------------------------------------------------------------
@@ -445,65 +375,27 @@ def export_jigsaws(data: str | Path, out: str | Path, *, task: str = "Suturing",
         raise ExportError(f"--fps must be > 0, got {fps}")
     teleop = teleop or TeleopMapping()
     header, episodes = _open_dataset(data)
-    _check_out(out)
+    check_out(out)
+    users = user_letters(ep.meta["surgeon"] for ep in episodes)
+    names = _trial_names(episodes, users, task)
     cols = header["kinematics_columns"]
     psm_idx = [cols.index(c) for c in PSM_COLUMNS]
-
-    from generators.styles import get_surgeon
-
-    users = user_letters(ep.meta["surgeon"] for ep in episodes)
-    names, counters = {}, {}
-    for ep in episodes:
-        u = users[ep.meta["surgeon"]]
-        counters[u] = counters.get(u, 0) + 1
-        if counters[u] > 999:
-            raise ExportError(f"user {u} has more than 999 trials; JIGSAWS numbers trials with 3 digits")
-        names[ep.id] = f"{task}_{u}{counters[u]:03d}"
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    task_tmp = tmp / task
     result = ExportResult(task_dir=out / task, trials={}, n_frames={}, videos=0)
     from tqdm import tqdm
 
-    try:
+    def write(tmp: Path) -> None:
+        task_tmp = tmp / task
         for sub in ("kinematics/AllGestures", "transcriptions", "video"):
             (task_tmp / sub).mkdir(parents=True)
         meta_lines = []
         for ep in tqdm(episodes, desc=f"export {task}", unit="ep", disable=not progress):
             name = names[ep.id]
-            g, keys = _arrays(ep)
-            kin = np.asarray(g["kinematics"][:], np.float64)
-            state = np.asarray(g["state"][:], np.int64)
-            if kin.ndim != 2 or kin.shape[1] != len(cols) or len(state) != len(kin):
-                raise ExportError(f"episode {ep.id}: kinematics {kin.shape} / state {state.shape} do not match "
-                                  f"the dataset's {len(cols)} columns; regenerate it")
-            src_fps = float(ep.meta["fps"])
-            psm = resample_psm(kin[:, psm_idx], src_fps, fps)
-            mtm = np.concatenate([teleop.psm_to_mtm(psm[:, :_N]), teleop.psm_to_mtm(psm[:, _N:])], axis=1)
-            rows = np.concatenate([mtm, psm], axis=1)
-            if not np.all(np.isfinite(rows)):
-                raise ExportError(f"episode {ep.id}: non-finite kinematics; regenerate it")
-            (task_tmp / "kinematics" / "AllGestures" / f"{name}.txt").write_text(_kinematics_text(rows))
-            held = hold_index(len(kin), src_fps, fps)
-            segments = gesture_segments(to_jigsaws(state)[held])
-            if segments:
-                text = "".join(f"{s} {e} G{gid} \r\n" for s, e, gid in segments)
-                (task_tmp / "transcriptions" / f"{name}.txt").write_bytes(text.encode("ascii"))
-            if video and "rgb" in keys:
-                _write_video(task_tmp / "video" / f"{name}_capture1.avi", g["rgb"], held, fps)
-                result.videos += 1
-            speed = ep.meta.get("style", {}).get("speed")
-            if speed is None:
-                try:
-                    speed = get_surgeon(ep.meta["surgeon"]).speed
-                except ValueError:
-                    speed = 1.0
-            grs = "\t".join([str(GRS_NOT_RATED)] * 6)
-            meta_lines.append((name, f"{name}\t\t{skill_level(float(speed))}\t{GRS_NOT_RATED}\t\t{grs}\r\n"))
+            n_rows, wrote_video = _write_trial(ep, name, task_tmp, len(cols), psm_idx, fps, teleop, video)
+            meta_lines.append(_meta_line(name, ep))
             result.trials[name] = ep.id
-            result.n_frames[name] = int(len(rows))
-        meta_text = "".join(line for _, line in sorted(meta_lines))  # trial order, as in JIGSAWS
+            result.n_frames[name] = n_rows
+            result.videos += wrote_video
+        meta_text = "".join(sorted(meta_lines))  # trial order, as in JIGSAWS
         (task_tmp / f"meta_file_{task}.txt").write_bytes(meta_text.encode("ascii"))
         if not result.videos:
             (task_tmp / "video").rmdir()
@@ -520,8 +412,59 @@ def export_jigsaws(data: str | Path, out: str | Path, *, task: str = "Suturing",
             "grs": f"not rated: written as {GRS_NOT_RATED}",
         }
         (tmp / "export.config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
-        os.replace(tmp, out)  # replaces an empty `out` folder too
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    write_folder(out, write)
     return result
+
+
+def _trial_names(episodes: list[Episode], users: dict[str, str], task: str) -> dict[str, str]:
+    """Episode id -> JIGSAWS trial name, ``<task>_<User><NNN>``, numbered per user in id order."""
+    names, counters = {}, {}
+    for ep in episodes:
+        u = users[ep.meta["surgeon"]]
+        counters[u] = counters.get(u, 0) + 1
+        if counters[u] > 999:
+            raise ExportError(f"user {u} has more than 999 trials; JIGSAWS numbers trials with 3 digits")
+        names[ep.id] = f"{task}_{u}{counters[u]:03d}"
+    return names
+
+
+def _write_trial(ep: Episode, name: str, task_dir: Path, n_cols: int, psm_idx: list[int], fps: float,
+                 teleop: TeleopMapping, video: bool) -> tuple[int, bool]:
+    """Write one trial's kinematics, transcription and video; returns (rows, whether a video was written)."""
+    g, keys = episode_arrays(ep)
+    kin = np.asarray(g["kinematics"][:], np.float64)
+    state = np.asarray(g["state"][:], np.int64)
+    if kin.ndim != 2 or kin.shape[1] != n_cols or len(state) != len(kin):
+        raise ExportError(f"episode {ep.id}: kinematics {kin.shape} / state {state.shape} do not match "
+                          f"the dataset's {n_cols} columns; regenerate it")
+    src_fps = float(ep.meta["fps"])
+    psm = resample_psm(kin[:, psm_idx], src_fps, fps)
+    mtm = np.concatenate([teleop.psm_to_mtm(psm[:, :_N]), teleop.psm_to_mtm(psm[:, _N:])], axis=1)
+    rows = np.concatenate([mtm, psm], axis=1)
+    if not np.all(np.isfinite(rows)):
+        raise ExportError(f"episode {ep.id}: non-finite kinematics; regenerate it")
+    (task_dir / "kinematics" / "AllGestures" / f"{name}.txt").write_text(_kinematics_text(rows))
+    held = hold_index(len(kin), src_fps, fps)
+    segments = gesture_segments(to_jigsaws(state)[held])
+    if segments:
+        text = "".join(f"{s} {e} G{gid} \r\n" for s, e, gid in segments)
+        (task_dir / "transcriptions" / f"{name}.txt").write_bytes(text.encode("ascii"))
+    wrote_video = video and "rgb" in keys
+    if wrote_video:
+        _write_video(task_dir / "video" / f"{name}_capture1.avi", g["rgb"], held, fps)
+    return int(len(rows)), wrote_video
+
+
+def _meta_line(name: str, ep: Episode) -> str:
+    """The trial's meta-file line: skill level from the style's speed, GRS not rated."""
+    from generators.styles import get_surgeon
+
+    speed = ep.meta.get("style", {}).get("speed")
+    if speed is None:
+        try:
+            speed = get_surgeon(ep.meta["surgeon"]).speed
+        except ValueError:
+            speed = 1.0
+    grs = "\t".join([str(GRS_NOT_RATED)] * 6)
+    return f"{name}\t\t{skill_level(float(speed))}\t{GRS_NOT_RATED}\t\t{grs}\r\n"
