@@ -15,7 +15,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
 
-from stisebench.common import CliError, parse_list, write_resolved  # noqa: E402
+from stisebench.common import CliError, load_config, parse_list, write_resolved  # noqa: E402
 
 
 # -- verbs -----------------------------------------------------------------------------------------
@@ -160,6 +160,23 @@ def _add_export(sub) -> None:
     from stisebench.verbs_export import add_export_jigsaws
 
     add_export_jigsaws(what)
+    lr = what.add_parser("lerobot", help="a LeRobotDataset (v3.0: parquet frames, MP4 video, meta/)",
+                         description="Write a generated dataset as a LeRobotDataset that lerobot's LeRobotDataset "
+                                     "(root=OUT) reads: kinematics as observation.state, the RGB as the video "
+                                     "observation.images.endoscope, surgical_state, events and technique as "
+                                     "features (docs/interop.md). OUT must be new or empty.")
+    mt = what.add_parser("mstcn", help="features/groundTruth/mapping/splits for MS-TCN and ASFormer",
+                         description="Write a generated dataset in the MS-TCN / ASFormer data layout: "
+                                     "features/<trial>.npy (D, T), groundTruth/<trial>.txt, mapping.txt and "
+                                     "splits/{train,test}.split1.bundle (docs/interop.md). OUT must be new or empty.")
+    mt.add_argument("--features", choices=["kinematics", "visual"],
+                    help="per-frame features: the kinematics columns (default) or a colour-grid image descriptor")
+    for p, func in ((lr, _export_lerobot), (mt, _export_mstcn)):
+        p.add_argument("--config", help="export parameters (JSON object with data, out[, features]); flags win")
+        p.add_argument("--data", help="dataset folder (written by stise generate)")
+        p.add_argument("--out", help="output folder (new or empty)")
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
+        p.set_defaults(func=func)
 
 
 def _export_video(args) -> int:
@@ -168,6 +185,37 @@ def _export_video(args) -> int:
     if not args.out.endswith(".mp4"):
         raise CliError(f"--out {args.out}: the video is written as FILE.mp4")
     print(f"video: {export_video(args.episode, args.out)}")
+    return 0
+
+
+def _export_params(args, defaults: dict) -> dict:
+    """``--config`` merged under the flags; ``data`` and ``out`` must end up given."""
+    cfg = load_config(args.config)
+    known = {"data", "out", *defaults}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise CliError(f"unknown key(s) {unknown} in {args.config}; known: {sorted(known)}")
+    params = dict(defaults, **cfg)
+    params.update({k: getattr(args, k) for k in known if getattr(args, k, None) is not None})
+    for key in ("data", "out"):
+        if not params.get(key):
+            raise CliError(f"give --{key} (or '{key}' in --config)")
+    return params
+
+
+def _export_lerobot(args) -> int:
+    from generators.export_lerobot import export_lerobot
+
+    p = _export_params(args, {})
+    print(f"lerobot: {export_lerobot(p['data'], p['out'], progress=not args.no_progress)}")
+    return 0
+
+
+def _export_mstcn(args) -> int:
+    from generators.export_mstcn import export_mstcn
+
+    p = _export_params(args, {"features": "kinematics"})
+    print(f"mstcn: {export_mstcn(p['data'], p['out'], features=p['features'], progress=not args.no_progress)}")
     return 0
 
 
