@@ -6,11 +6,19 @@ tissue pad with a seam, a curved needle and a thread (:mod:`sim.scene`).
 
 Registration
 ------------
-Gymnasium 1.x no longer loads ``gymnasium.envs`` entry points by itself, so make the id known by
-importing this module (it calls :func:`register_envs`), or let ``gymnasium.make`` import it::
+Gymnasium 1.x no longer loads ``gymnasium.envs`` entry points by itself; ``import generators``
+registers the id (:mod:`generators.registration`, without importing MuJoCo)::
 
     import gymnasium as gym
-    env = gym.make("generators.env:StiseBench/Suturing-v0", width=64, height=64)
+    import generators
+
+    gym.register_envs(generators)
+    env = gym.make("StiseBench/Suturing-v0", width=64, height=64)
+
+Several environments side by side: ``gym.make_vec("StiseBench/Suturing-v0", num_envs=2,
+vectorization_mode="sync", width=64, height=64)``; ``vectorization_mode="async"`` with
+``vector_kwargs={"context": "spawn"}`` runs each in its own process (spawned, not forked: a forked
+worker inherits the parent's EGL state and hangs once the parent has rendered).
 
 Observation (``Dict``)
 ----------------------
@@ -123,7 +131,7 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from generators.states import MEAN_DURATIONS  # noqa: E402
+from generators.registration import ENV_ID, MAX_EPISODE_STEPS, max_episode_steps, register_envs  # noqa: E402
 from generators.styles import get_technique  # noqa: E402
 from generators.suture import SutureScript, TaskSpec, scene_config_for  # noqa: E402
 from sim.ik import UnreachableError  # noqa: E402
@@ -142,8 +150,6 @@ __all__ = [
     "reset_scene",
     "throw_targets",
 ]
-
-ENV_ID = "StiseBench/Suturing-v0"
 
 #: Jaws count as closed at or below this measured gripper angle (rad).
 JAW_CLOSED = 0.15
@@ -164,31 +170,6 @@ _ACTION_FIELDS = ("dpos_x", "dpos_y", "dpos_z", "drot_x", "drot_y", "drot_z", "j
 ACTION_NAMES: tuple[str, ...] = tuple(f"{arm}.{f}" for arm in PSMS for f in _ACTION_FIELDS) + tuple(
     f"{ECM}.dpos_{a}" for a in "xyz")
 _N_PSM = len(_ACTION_FIELDS)
-
-
-def _max_episode_steps(task: TaskSpec) -> int:
-    """About twice the mean scripted duration of `task` (all states once per throw), in frames."""
-    per_throw = sum(MEAN_DURATIONS.values()) * task.duration_scale
-    return int(np.ceil(2.0 * per_throw * task.n_throws * task.fps / 100.0) * 100)
-
-
-#: Step limit of the registered id (TimeLimit), for the default task (4 throws at 10 Hz).
-MAX_EPISODE_STEPS = _max_episode_steps(TaskSpec())
-
-
-def register_envs() -> None:
-    """Register :data:`ENV_ID` with Gymnasium (idempotent).
-
-    Examples
-    --------
-    >>> import gymnasium as gym
-    >>> register_envs()
-    >>> gym.spec(ENV_ID).max_episode_steps == MAX_EPISODE_STEPS
-    True
-    """
-    if ENV_ID in gym.registry:
-        return
-    gym.register(id=ENV_ID, entry_point="generators.env:SuturingEnv", max_episode_steps=MAX_EPISODE_STEPS)
 
 
 def throw_targets(cfg: SceneConfig, technique: str) -> np.ndarray:
@@ -349,7 +330,11 @@ class SuturingEnv(gym.Env):
                                entered_now=False, completed_now=False, lost=False)
 
     def step(self, action):
-        """Advance one frame; returns ``(obs, reward, terminated, truncated, info)``."""
+        """Advance one frame; returns ``(obs, reward, terminated, truncated, info)``.
+
+        The action becomes per-arm goals (:meth:`_goals`), the goals joint-space plans
+        (:meth:`_plan`), and the plans are run over the step's control ticks (:meth:`_run`).
+        """
         if self._mc is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
@@ -358,9 +343,27 @@ class SuturingEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         clipped = np.clip(a, self.action_space.low, self.action_space.high)
-        was_clipped = bool(np.any(clipped != a))
-        sc, mc = self.scene, self._mc
+        unreachable, plans = self._plan(self._goals(clipped))
+        tip0, target0 = self._tip_world(), self._current_target()
+        grasped, released, entered_now, completed_now = self._run(plans)
+        self._frame += 1
 
+        reward = 0.0
+        if target0 is not None:
+            reward += PROGRESS_SCALE * (np.linalg.norm(tip0 - target0) - np.linalg.norm(self._tip_world() - target0))
+        reward += ENTRY_BONUS * entered_now + THROW_BONUS * completed_now
+        lost = self._needle_lost()
+        if lost:
+            reward -= LOST_PENALTY
+        terminated = bool(lost or (self._success and self.terminate_on_success))
+        obs = self._observe(camera_follow=ECM in plans)
+        info = self._info(unreachable=tuple(unreachable), clipped=bool(np.any(clipped != a)), grasped=grasped,
+                          released=released, entered_now=entered_now, completed_now=completed_now, lost=lost)
+        return obs, float(reward), terminated, False, info
+
+    def _goals(self, clipped: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+        """Set the jaws; the pose goal (position, rotation or None) of every arm the action moves."""
+        sc = self.scene
         goals: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
         for i, arm in enumerate(PSMS):
             block = clipped[i * _N_PSM:(i + 1) * _N_PSM]
@@ -371,7 +374,11 @@ class SuturingEnv(gym.Env):
         d_ecm = clipped[2 * _N_PSM:]
         if np.any(d_ecm != 0.0):
             goals[ECM] = (self._setpoint[ECM][0] + d_ecm, None)
+        return goals
 
+    def _plan(self, goals: Mapping) -> tuple[list[str], dict]:
+        """The arms whose goal IK cannot reach, and ``arm -> (q0, q1, p0, p1, turn)`` for the others."""
+        sc, mc = self.scene, self._mc
         unreachable, plans = [], {}
         for arm, (p1, R1) in goals.items():
             q0 = sc.data.ctrl[sc.arms[arm].actuators].copy()
@@ -385,9 +392,13 @@ class SuturingEnv(gym.Env):
             p0, R0 = self._setpoint[arm]
             turn = None if R1 is None else slerp(R0, R1)
             plans[arm] = (q0, q1, p0, p1, turn)
+        return unreachable, plans
 
-        tip0 = self._tip_world()
-        target0 = self._current_target()
+    def _run(self, plans: Mapping) -> tuple[tuple[str, ...], tuple[str, ...], bool, bool]:
+        """Run the plans over the step's ticks (Cartesian, joint space where the path is unreachable);
+        returns the arms that grasped and released the needle, and whether a throw was entered or
+        completed."""
+        mc = self._mc
         grasped, released = [], []
         entered_now = completed_now = False
         n = self.ticks_per_step
@@ -409,21 +420,7 @@ class SuturingEnv(gym.Env):
             completed_now |= c
         for arm, (_, _, _, p1, turn) in plans.items():
             self._setpoint[arm] = (p1.copy(), None if turn is None else turn(1.0))
-        self._frame += 1
-
-        reward = 0.0
-        if target0 is not None:
-            reward += PROGRESS_SCALE * (np.linalg.norm(tip0 - target0) - np.linalg.norm(self._tip_world() - target0))
-        reward += ENTRY_BONUS * entered_now + THROW_BONUS * completed_now
-        lost = self._needle_lost()
-        if lost:
-            reward -= LOST_PENALTY
-        terminated = bool(lost or (self._success and self.terminate_on_success))
-        obs = self._observe(camera_follow=ECM in plans)
-        info = self._info(unreachable=tuple(unreachable), clipped=was_clipped, grasped=tuple(grasped),
-                          released=tuple(released), entered_now=entered_now, completed_now=completed_now,
-                          lost=lost)
-        return obs, float(reward), terminated, False, info
+        return tuple(grasped), tuple(released), entered_now, completed_now
 
     def render(self):
         """The latest RGB frame (H, W, 3) uint8 in ``"rgb_array"`` mode; None otherwise."""
@@ -696,6 +693,3 @@ class ScriptedPolicy:
             a[i * _N_PSM + 6] = np.clip(jaws[arm], 0.0, JAW_OPEN_MAX)
         a[2 * _N_PSM:] = plan.pos[ECM][frames[ECM]] - info["setpoint"][ECM]["pos"]
         return a.astype(np.float32)
-
-
-register_envs()

@@ -146,3 +146,59 @@ def test_jaws_closing_away_from_the_needle_grasp_nothing(env):
     *_, info = env.step(a)
     *_, info = env.step(_zero())
     assert info["grasped"] == () and info["holder"] is None
+
+
+# -- registration and vector environments ----------------------------------------------------------
+
+def test_import_generators_registers_the_id_without_loading_mujoco():
+    import subprocess
+    import sys
+
+    code = ("import sys, gymnasium as gym, generators; gym.register_envs(generators); "
+            "assert 'StiseBench/Suturing-v0' in gym.registry, 'not registered'; "
+            "assert 'mujoco' not in sys.modules and 'generators.env' not in sys.modules, 'heavy import'")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+
+
+def test_registered_step_limit_follows_the_default_task():
+    from generators.registration import MAX_EPISODE_STEPS, max_episode_steps
+
+    task = TaskSpec()
+    assert gym.spec(ENV_ID).max_episode_steps == MAX_EPISODE_STEPS
+    assert MAX_EPISODE_STEPS == max_episode_steps(task.n_throws, task.duration_scale, task.fps)
+
+
+def _rollout(env, seeds, steps=3):
+    """Observations of `steps` zero-action steps after reset(seed=seeds) of a (vector) env."""
+    obs, _ = env.reset(seed=seeds)
+    out = [obs]
+    for _ in range(steps):
+        zero = np.zeros(env.action_space.shape, np.float32)
+        obs, *_ = env.step(zero)
+        out.append(obs)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_two_envs_side_by_side_match_single_envs(mode):
+    kwargs = dict(n_throws=1, duration_scale=0.2, width=32, height=32)
+    # async: spawned workers (a forked one would inherit this process's EGL state and hang)
+    extra = {"vector_kwargs": {"context": "spawn"}} if mode == "async" else {}
+    vec = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode=mode, **extra, **kwargs)
+    try:
+        assert vec.num_envs == 2 and vec.single_action_space.shape == (17,)
+        batched = _rollout(vec, [3, 4])
+    finally:
+        vec.close()
+    for i, seed in enumerate((3, 4)):
+        single = gym.make(ENV_ID, **kwargs)
+        try:
+            alone = _rollout(single, seed)
+        finally:
+            single.close()
+        for b, a in zip(batched, alone):
+            assert b["rgb"].shape == (2, 32, 32, 3)
+            for key in ("rgb", "mask", "kinematics", "events"):
+                np.testing.assert_array_equal(b[key][i], a[key])
+    assert not np.array_equal(batched[0]["rgb"][0], batched[0]["rgb"][1])  # the seeds place the needle apart
