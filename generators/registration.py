@@ -28,7 +28,7 @@ def max_episode_steps(n_throws: int = 4, duration_scale: float = 1.0, fps: float
     Examples
     --------
     >>> max_episode_steps(n_throws=1, duration_scale=0.2)
-    100
+    200
     """
     from generators.states import MEAN_DURATIONS
 
