@@ -42,6 +42,7 @@ import numpy as np
 from sklearn.metrics import silhouette_score
 
 from eval.metrics import segments
+from generators.extras import require
 from stisenet.trial import Trial
 from stisenet.windows import resample_indices
 
@@ -318,7 +319,7 @@ def embed_codes(codes: Codes, *, random_state: int = 0, n_neighbors: int = 15,
 
 def _umap(points: np.ndarray, params: dict) -> np.ndarray:
     """2-D UMAP embedding of (n, d) points; spectral initialisation needs more points than a handful."""
-    import umap
+    umap = require("umap", "umap", "for the UMAP figures; --no-umap skips them")
 
     init = "spectral" if len(points) > 10 else "random"
     with warnings.catch_warnings():

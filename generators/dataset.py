@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from generators.extras import require
+
 FORMAT_VERSION = 1
 #: Bumped whenever the same spec would give different arrays, so that resuming never mixes episodes
 #: of two generator versions in one dataset. 0.2.0: the thread has 8 links, not 16. 0.3.0: frames
@@ -706,6 +708,8 @@ def write_dataset(spec: DatasetSpec, out: str | Path, *, workers: int = 1, execu
         raise SpecError(f"--workers must be >= 1, got {workers}")
     if executor not in ("local", "ray"):
         raise SpecError(f"--executor must be local or ray, got {executor!r}")
+    if executor == "ray":
+        require("ray", "ray", "for --executor ray")  # before anything is written
     plans = plan_episodes(spec) if plans is None else plans
     out = Path(out)
     prepare_output(out, dataset_header(spec))

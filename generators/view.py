@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from generators.extras import require
 from generators.preview import PALETTE, video
 
 MASK_COLOURS = {0: (0, 0, 0), 1: (200, 110, 110), 2: (40, 220, 60), 3: (40, 90, 240), 4: (250, 240, 60),
@@ -37,7 +38,7 @@ def _episode(path: str | Path):
 
 def log_episode(path: str | Path, out: str | Path | None = None, spawn: bool = False) -> Path | None:
     """Write (or stream) a Rerun recording of one episode; returns the .rrd path when saving."""
-    import rerun as rr
+    rr = require("rerun", "view", "for stise view")
 
     ep, meta, g, header = _episode(path)
     rec = rr.RecordingStream("stisebench", recording_id=f"{ep.parent.parent.name}/{ep.name}")

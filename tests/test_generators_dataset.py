@@ -135,6 +135,7 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_ray_executor_gives_the_same_dataset(tiny, tmp_path):
+    pytest.importorskip("ray")  # the ray extra (installed by the dev extra)
     out = tmp_path / "ray"
     write_dataset(load_spec(preset="tiny"), out, workers=2, executor="ray", progress=False)
     assert_same_dataset(tiny, out)

@@ -1,0 +1,59 @@
+"""Optional dependencies, imported where they are used, with a one-line message naming the extra.
+
+The core install (``pip install stisebench``) generates, trains, evaluates and exports; a few
+verbs need more, installed as extras:
+
+===========  ==============  ==========================================================
+extra        packages        needed by
+===========  ==============  ==========================================================
+``ray``      ``ray``         ``--executor ray`` (``stise generate``, ``stise sweep``)
+``umap``     ``umap-learn``  the UMAP figures of ``stise robustness`` (or ``--no-umap``)
+``view``     ``rerun-sdk``   ``stise view`` (Rerun recordings)
+``lerobot``  ``lerobot``     reading a ``stise export lerobot`` folder with LeRobot
+===========  ==============  ==========================================================
+
+Examples
+--------
+>>> require("json", "none").__name__
+'json'
+>>> require("no_such_module_here", "ray", "for --executor ray")
+Traceback (most recent call last):
+...
+generators.extras.MissingExtra: no_such_module_here is not installed; pip install stisebench[ray] (for --executor ray)
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+__all__ = ["MissingExtra", "require"]
+
+
+class MissingExtra(ImportError, ValueError):
+    """An optional dependency is not installed; the one-line message names the extra to install.
+
+    An :class:`ImportError` for code that tests imports, and a :class:`ValueError` so that the
+    ``stise`` command reports it as bad input (one line, exit status 2).
+    """
+
+
+def require(module: str, extra: str, purpose: str | None = None) -> ModuleType:
+    """Import `module`, or raise :class:`MissingExtra` saying ``pip install stisebench[<extra>]``.
+
+    Parameters
+    ----------
+    module : str
+        Module to import (``"ray"``, ``"umap"``, ``"rerun"``).
+    extra : str
+        The stisebench extra that installs it.
+    purpose : str, optional
+        What needs it, for the end of the message (``"for stise view"``).
+    """
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module and not module.startswith(f"{e.name}."):
+            raise  # the module is there but one of its own imports is missing
+        why = f" ({purpose})" if purpose else ""
+        raise MissingExtra(f"{module} is not installed; pip install stisebench[{extra}]{why}") from None
