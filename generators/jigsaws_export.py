@@ -399,18 +399,10 @@ def export_jigsaws(data: str | Path, out: str | Path, *, task: str = "Suturing",
         (task_tmp / f"meta_file_{task}.txt").write_bytes(meta_text.encode("ascii"))
         if not result.videos:
             (task_tmp / "video").rmdir()
-        config = {
-            "data": str(data.resolve()),
-            "out": str(out.resolve()),
-            "task": task,
-            "fps": fps,
-            "teleop": teleop.to_dict(),
-            "video": bool(video),
-            "users": users,
-            "trials": result.trials,
-            "skill_rule": "E if style speed < 0.95, I if <= 1.05, else N",
-            "grs": f"not rated: written as {GRS_NOT_RATED}",
-        }
+        config = {"data": str(data.resolve()), "out": str(out.resolve()), "task": task, "fps": fps,
+                  "teleop": teleop.to_dict(), "video": bool(video), "users": users, "trials": result.trials,
+                  "skill_rule": "E if style speed < 0.95, I if <= 1.05, else N",
+                  "grs": f"not rated: written as {GRS_NOT_RATED}"}
         (tmp / "export.config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
 
     write_folder(out, write)

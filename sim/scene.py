@@ -25,7 +25,14 @@ from dm_control import mjcf
 
 from sim.appearance import TissueTexture, png_bytes, tissue_texture_image
 
-ASSETS = Path(os.environ.get("STISE_ASSETS", Path(__file__).resolve().parents[1] / "assets"))
+
+def _default_assets() -> Path:
+    """The MJCF models: ``sim/assets`` in an installed wheel, else ``assets/`` of the checkout."""
+    here = Path(__file__).resolve().parent
+    return here / "assets" if (here / "assets").is_dir() else here.parent / "assets"
+
+
+ASSETS = Path(os.environ.get("STISE_ASSETS", _default_assets()))
 
 PSMS = ("psm_left", "psm_right")
 ECM = "ecm"
