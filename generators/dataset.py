@@ -17,6 +17,7 @@ from pathlib import Path
 
 from generators.episode import EpisodeJob
 from generators.executors import run_local, run_ray
+from generators.extras import require
 from generators.fileio import atomic_write_text
 from generators.format import dataset_header, index_line
 from generators.spec import DatasetSpec, EpisodePlan, SpecError, plan_episodes
@@ -41,6 +42,8 @@ def write_dataset(spec: DatasetSpec, out: str | Path, *, workers: int = 1, execu
         raise SpecError(f"--workers must be >= 1, got {workers}")
     if executor not in ("local", "ray"):
         raise SpecError(f"--executor must be local or ray, got {executor!r}")
+    if executor == "ray":
+        require("ray", "ray", "for --executor ray")  # before anything is written
     plans = plan_episodes(spec) if plans is None else plans
     out = Path(out)
     prepare_output(out, dataset_header(spec))
