@@ -2,6 +2,7 @@
 
 import json
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -17,6 +18,15 @@ JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE", REPO.parent / "shar
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Each module starts with torch on one thread, as the modules' own ``set_num_threads(1)`` means: UMAP
+    (numba), run by earlier modules, resets OpenMP's thread count, and the kill-and-resume tests compare
+    this process's floats with those of a subprocess run with ``OMP_NUM_THREADS=1``."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -4,8 +4,10 @@ Each case breaks a copy of conftest's ``small_dataset`` (or of a run, an evaluat
 JIGSAWS or generic folder made here), drives the ``stise`` command line in-process
 (:func:`stisebench.cli.main`), and checks the exit status, that stderr is one
 ``stise VERB: error:`` line naming the broken file, and that the verb's ``--out`` was not created
-(or, for a folder that already held work, is byte for byte as it was). The last test kills
-``stise evaluate`` with SIGKILL half way and checks that a rerun gives the uninterrupted results.
+(or, for a folder that already held work, is byte for byte as it was). One test kills
+``stise evaluate`` with SIGKILL half way and checks that a rerun gives the uninterrupted results
+(the kill tests of ``stise generate``, ``stise sweep`` and ``stise train`` are beside their verbs'
+other tests).
 """
 
 from __future__ import annotations
