@@ -575,6 +575,11 @@ def _camera_motion(scene: SurgicalScene, value: list, frame_index: int, rng: np.
 # -- the registry ----------------------------------------------------------------------------------
 
 def _registry() -> dict[str, Factor]:
+    """Every factor, by name, in application order within each kind.
+
+    One function because it is a table: one ``Factor(...)`` row a factor, in the order and with the
+    values of the module docstring's table, which is easier to check against it kept whole.
+    """
     fl, vec, slots = (0.0, 1.0), Independent, SceneConfig().extra_lights
     factors = [
         Factor("light.intensity", "parametric", 1.0, (0.75, 0.55, 0.4, 0.28, 0.18), LogUniform(0.4, 1.6),

@@ -166,6 +166,10 @@ def plan_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
     Candidates are tried in a fixed order (upright plane and the standard grips first); each is
     checked with IK along the drive, the extraction, the hand-off and the lay-down. Raises
     ``ValueError`` naming the throw when nothing fits (a scene whose ports cannot reach it).
+
+    One function because the checks are closures over the scene's IK solvers and the search is one
+    nested loop in a fixed order (tilt, right grip, left side, left grip, hand-off angle) whose order
+    is part of the result: the first feasible candidate wins, so the same scene plans the same throws.
     """
     from sim.ik import IKSolver
 
@@ -661,7 +665,7 @@ class SutureScript:
 
 @dataclass
 class TrialResult:
-    """Arrays and metadata of one generated trial (see DESIGN.md for the on-disk layout)."""
+    """Arrays and metadata of one generated trial (see docs/format.md for the on-disk layout)."""
 
     arrays: dict[str, np.ndarray]
     segments: list[Segment]
@@ -710,6 +714,11 @@ def run_trial(task: TaskSpec, seed: int, scene_config: SceneConfig | None = None
     >>> res = run_trial(TaskSpec(n_throws=1, duration_scale=0.2), seed=0)
     >>> res.arrays["state"].shape == res.arrays["time"].shape
     True
+
+    Notes
+    -----
+    One function because most of its length is this docstring and the ``meta`` record; the body
+    is build, script, collect, in that order, and the script itself lives in :class:`SutureScript`.
     """
     cfg = scene_config_for(task, scene_config)
     scene = SurgicalScene(cfg)

@@ -36,7 +36,12 @@ def _episode(path: str | Path):
 
 
 def log_episode(path: str | Path, out: str | Path | None = None, spawn: bool = False) -> Path | None:
-    """Write (or stream) a Rerun recording of one episode; returns the .rrd path when saving."""
+    """Write (or stream) a Rerun recording of one episode; returns the .rrd path when saving.
+
+    One function because every part logs to the one recording stream and shares its time columns
+    (``frame``, ``sim_time``) and the episode's arrays; split up, each part would take all of them
+    as arguments while doing little more than one ``rec.log`` or ``rec.send_columns`` call.
+    """
     import rerun as rr
 
     ep, meta, g, header = _episode(path)

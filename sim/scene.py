@@ -167,7 +167,12 @@ def port_frame(port: Vec3, aim: Vec3) -> np.ndarray:
 # -- model building --------------------------------------------------------------------------------
 
 def build_mjcf(cfg: SceneConfig) -> mjcf.RootElement:
-    """Compose the scene's MJCF model from the assets and `cfg` (nothing is compiled here)."""
+    """Compose the scene's MJCF model from the assets and `cfg` (nothing is compiled here).
+
+    One function because it reads as the model file would: options, assets, surfaces, props,
+    lights, arms and welds in document order; most lines set one MJCF attribute each, and the
+    props that need logic of their own are already helpers (``_add_tissue``, ``_add_needle_and_thread``).
+    """
     root = mjcf.RootElement(model="stisebench_suturing")
     root.compiler.angle = "radian"
     root.compiler.autolimits = True

@@ -178,7 +178,7 @@ def _verbs():
     from stisebench.verbs_finetune import add_finetune
     from stisebench.verbs_train import add_train
 
-    # DESIGN.md's order, then the extra preview
+    # the pipeline's order (docs/cli.md), then the extra preview
     return (_add_generate, _add_sweep, _add_view, _add_export, add_cluster, add_train, add_finetune,
             add_evaluate, add_robustness, add_report, add_demo, _add_preview)
 

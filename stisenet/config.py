@@ -1,6 +1,6 @@
 """StiseNet hyper-parameters: one dataclass holding the paper's defaults.
 
-Defaults follow Qin et al. (Sec. II-E) and DESIGN.md: 10 Hz, T_obs = 20, 256x256 RGB + mask
+Defaults follow Qin et al. (2021, Sec. II-E) and docs/format.md: 10 Hz, T_obs = 20, 256x256 RGB + mask
 input, n_vis = n_kin = 40, n_evt = 4, dropout psi 0.4, a 1:5 P1:P2 schedule. The paper does not
 give the sizes of e1/e2, M, D, the visual trunk, the loss weights or the learning rate; the
 defaults here for those are ours (see the field comments).
@@ -28,7 +28,7 @@ class StiseNetConfig:
     t_obs: int = 20  # observation window (frames): training window and input-attention span
     image_size: int = 256  # frames are resized to image_size x image_size
     in_channels: int = 4  # RGB + mask (3 = RGB only, an ablation)
-    kin_dim: int = 38  # K: kinematics columns (DESIGN.md: 2 PSM blocks of 19)
+    kin_dim: int = 38  # K: kinematics columns (docs/format.md: 2 PSM blocks of 19)
     evt_dim: int = 2  # E: event columns (camera_follow, clutch)
     n_classes: int = 11  # surgical states (HERNIA-20 S1-S11)
     n_techniques: int = 4  # technique clusters l (paper: k = 4 for HERNIA-20)

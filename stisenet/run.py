@@ -2,7 +2,7 @@
 
 ``load_run(RUN)`` rebuilds the model of a :func:`stisenet.train.train` run folder from its
 config.json and a checkpoint, in eval mode. Called on a batch dict it returns per-frame state
-logits (B, T, C) — a tensor, not StiseNet's output dict (DESIGN.md). The batch holds the model's
+logits (B, T, C) — a tensor, not StiseNet's output dict (docs/format.md). The batch holds the model's
 own inputs, exactly what :class:`stisenet.windows.WindowDataset` yields with the run's
 :class:`~stisenet.windows.InputSpec` (``run.spec``): ``"kin"`` (B, T, K) the normalised kinematic
 features, ``"evt"`` (B, T, E) 0/1 events, ``"vis"`` (B, T, C, S, S) float images (or

@@ -1,7 +1,7 @@
 """A small U-Net for the paper's scene segmentation, and the mask helpers around it.
 
 The paper segments each frame into "tissue" and "surgical instrument" with a frozen U-Net and
-appends the mask to the RGB image as a fourth channel. Our masks carry six ids (DESIGN.md:
+appends the mask to the RGB image as a fourth channel. Our masks carry six ids (docs/format.md:
 0 background, 1 tissue, 2 left instrument, 3 right instrument, 4 needle, 5 thread); we keep a
 background class (pixels that are neither, e.g. outside the tissue pad) and fold the needle and
 the thread into "instrument": they are rigid or thin objects held by the instruments, the

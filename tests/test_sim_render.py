@@ -70,7 +70,7 @@ def test_moving_one_instrument_changes_pixels_only_where_it_is(scene):
 
 
 def test_tooltips_project_onto_their_own_instrument():
-    """DESIGN: (u, v) = (K (T [p, 1])[:3]) / z lands within 3 px of the instrument's own class
+    """docs/format.md: (u, v) = (K (T [p, 1])[:3]) / z lands within 3 px of the instrument's own class
     whenever the tooltip is in view and not hidden behind something else."""
     scene = SurgicalScene()
     mc = MotionController(scene)
