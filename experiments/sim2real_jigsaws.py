@@ -1,16 +1,18 @@
 """Sim-pretraining then real fine-tuning on JIGSAWS, against training from scratch.
 
-Leave-one-user-out over the JIGSAWS users available (the shared sample: B, C, D), so each model
+Leave-one-user-out over the JIGSAWS users available (the sample: B, C, D), so each model
 trains on two users (the low-data setting of the issue) and is tested on the third; a second
 setting trains on a single user and tests on the other two. Every model is kinematics-only
 (JIGSAWS logs no events), the non-adversarial variant (na), causal, with the same number of
 updates. Scores: frame accuracy, edit, F1@{10,25,50} per test trial, mean over trials, then mean
 over splits (eval.metrics.score_trials).
 
-    python experiments/sim2real_jigsaws.py --jigsaws ../shared/data/jigsaws-sample/Suturing \
+    python experiments/sim2real_jigsaws.py --jigsaws /path/to/JIGSAWS/Suturing \
         --out runs/sim2real --steps 600
 
-writes OUT/results.json and OUT/results.md and copies both to experiments/results/sim2real_jigsaws.*.
+``--jigsaws`` defaults to ``$STISE_JIGSAWS_SAMPLE/Suturing``, else ``data/jigsaws-sample/Suturing``
+(the same sample the tests read). The script writes OUT/results.json and OUT/results.md and copies
+both to experiments/results/sim2real_jigsaws.*.
 Every step is a `stise` verb and resumes when the script is run again.
 """
 
@@ -19,6 +21,8 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +38,11 @@ SIM_SPEC = {"name": "sim2real", "seed": 11,
             "splits": {"by": "random", "val": 0.1, "test": 0.0}}
 
 
+#: The JIGSAWS Suturing folder read when --jigsaws is not given.
+DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
+                                      Path(__file__).resolve().parents[1] / "data" / "jigsaws-sample"), "Suturing")
+
+
 def run(cmd: list[str]) -> None:
     print("$ stise " + " ".join(cmd), flush=True)
     if stise(cmd) != 0:
@@ -42,12 +51,17 @@ def run(cmd: list[str]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--jigsaws", required=True, help="JIGSAWS task folder, e.g. .../Suturing")
+    ap.add_argument("--jigsaws", default=str(DEFAULT_JIGSAWS),
+                    help=f"JIGSAWS task folder, e.g. .../Suturing (default {DEFAULT_JIGSAWS})")
     ap.add_argument("--out", default="runs/sim2real")
     ap.add_argument("--steps", type=int, default=600, help="updates of every JIGSAWS run")
     ap.add_argument("--pretrain-steps", type=int, default=1500)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    if not Path(args.jigsaws, "kinematics").is_dir():
+        print(f"error: --jigsaws {args.jigsaws} is not a JIGSAWS task folder (no kinematics/); pass your "
+              f"copy's Suturing folder, or set STISE_JIGSAWS_SAMPLE to the folder that holds it", file=sys.stderr)
+        raise SystemExit(2)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = out / "sim_spec.json"

@@ -7,16 +7,14 @@ of both tooltips and a gripper open/close each) along it. Every trial has its
 own length (15-30 s at 10 Hz), a smooth random speed profile (time warping),
 path amplitude, workspace offset per arm, and sensor noise.
 
-The JIGSAWS run uses the sample at ``<repo>/../shared/data/jigsaws-sample`` or
-``$STISE_JIGSAWS_SAMPLE`` and skips when it is absent.
+The JIGSAWS run reads the sample through conftest's ``jigsaws_suturing`` fixture and skips when
+it is absent.
 """
 
 from __future__ import annotations
 
 import doctest
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,10 +30,6 @@ from stisenet.cluster import (
 from stisenet.jigsaws import read_jigsaws
 from stisenet.trial import Trial
 
-SAMPLE = Path(
-    os.environ.get("STISE_JIGSAWS_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample")
-)
-SUTURING = SAMPLE / "Suturing"
 
 TECHNIQUES = ("left_to_right", "right_to_left", "vertical")
 FPS = 10.0
@@ -268,10 +262,8 @@ def test_cluster_errors():
 
 
 # ------------------------------ real JIGSAWS ------------------------------- #
-def test_jigsaws_sample_runs(tmp_path):
-    if not SUTURING.is_dir():
-        pytest.skip(f"JIGSAWS sample not found at {SUTURING} (set STISE_JIGSAWS_SAMPLE)")
-    trials = read_jigsaws(SUTURING)
+def test_jigsaws_sample_runs(tmp_path, jigsaws_suturing):
+    trials = read_jigsaws(jigsaws_suturing)
     config = ClusterConfig(k_range=range(2, 6), target_hz=0.5, n_init=2)
     result = cluster_trials(trials, config)
     assert result.chosen_k in range(2, 6)

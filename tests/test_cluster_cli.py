@@ -2,24 +2,17 @@
 
 The dataset is the ``tiny`` preset with three episodes per technique (nine trials, two throws
 each, masks only, 16x16): DTW k-means on the tooltip paths must recover the three techniques.
-The JIGSAWS run uses ``<repo>/../shared/data/jigsaws-sample`` or ``$STISE_JIGSAWS_SAMPLE`` and
-skips when it is absent.
+The JIGSAWS run reads the sample through conftest's ``jigsaws_suturing`` fixture and skips when it
+is absent.
 """
 
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import pytest
 
 from stisebench.cli import main
-
-SAMPLE = Path(
-    os.environ.get("STISE_JIGSAWS_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample")
-)
-SUTURING = SAMPLE / "Suturing"
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +72,9 @@ def test_cluster_refuses_bad_input_in_one_line(dataset, tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
-@pytest.mark.skipif(not SUTURING.is_dir(), reason="JIGSAWS sample not present")
-def test_cluster_runs_on_jigsaws(tmp_path, capsys):
+def test_cluster_runs_on_jigsaws(tmp_path, capsys, jigsaws_suturing):
     out = tmp_path / "jigsaws"
-    assert main(["cluster", "--data", f"jigsaws:{SUTURING}", "--k-max", "3", "--n-init", "1", "--out", str(out),
+    assert main(["cluster", "--data", f"jigsaws:{jigsaws_suturing}", "--k-max", "3", "--n-init", "1", "--out", str(out),
                   "--no-progress"]) == 0
     result = json.loads((out / "clusters.json").read_text())
     assert result["ari"] is None and result["chosen_k"] in (2, 3)  # JIGSAWS has no technique labels

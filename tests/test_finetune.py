@@ -1,7 +1,5 @@
 """stise finetune: weights carried over, read-out mapped through the state map, freezing, errors."""
 
-import os
-from pathlib import Path
 
 import pytest
 import torch
@@ -10,9 +8,6 @@ from generators.dataset import load_spec, write_dataset
 from stisebench.cli import main
 from stisebench.verbs_finetune import head_map
 from stisenet.train import load_checkpoint
-
-SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
-                             Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample")) / "Suturing"
 
 
 @pytest.fixture(scope="module")
@@ -63,11 +58,10 @@ def test_bad_finetune_calls(pretrained, tmp_path, capsys):
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
-@pytest.mark.skipif(not SAMPLE.is_dir(), reason="JIGSAWS sample not found (set STISE_JIGSAWS_SAMPLE)")
-def test_sim_pretrained_to_jigsaws_maps_the_read_out(pretrained, tmp_path):
+def test_sim_pretrained_to_jigsaws_maps_the_read_out(pretrained, tmp_path, jigsaws_suturing):
     _, pre = pretrained
     out = tmp_path / "jig"
-    assert main(["finetune", "--pretrained", str(pre), "--data", f"jigsaws:{SAMPLE}", "--users", "B",
+    assert main(["finetune", "--pretrained", str(pre), "--data", f"jigsaws:{jigsaws_suturing}", "--users", "B",
                  "--max-steps", "0", "--out", str(out), "--no-progress"]) == 0
     a, b = weights(pre), weights(out)
     w_src, w = a["M.head.weight"], b["M.head.weight"]
@@ -75,5 +69,5 @@ def test_sim_pretrained_to_jigsaws_maps_the_read_out(pretrained, tmp_path):
     # G3 (id 2) <- S3 and S4 (ids 2, 3); G6 (id 5) <- S7 and S9 (ids 6, 8)
     assert torch.allclose(w[2], w_src[[2, 3]].mean(0)) and torch.allclose(w[5], w_src[[6, 8]].mean(0))
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("M.head"))
-    assert main(["finetune", "--pretrained", str(pre), "--data", f"jigsaws:{SAMPLE}", "--users", "B",
+    assert main(["finetune", "--pretrained", str(pre), "--data", f"jigsaws:{jigsaws_suturing}", "--users", "B",
                  "--max-steps", "5", "--out", str(out), "--no-progress"]) == 0

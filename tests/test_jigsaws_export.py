@@ -2,9 +2,7 @@
 
 import argparse
 import json
-import os
 import re
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,8 +16,6 @@ from stisebench.verbs_export import add_export_jigsaws
 from stisenet.data import open_dataset
 from stisenet.jigsaws import KINEMATICS_COLUMNS, load_video, read_jigsaws
 
-JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
-                                     Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample"))
 PSM = slice(38, 76)
 
 
@@ -143,10 +139,13 @@ def test_files_follow_the_jigsaws_layout_and_formatting(dataset, exported):
     fields = [line.decode().split("\t") for line in lines[:-1]]
     assert [f[0] for f in fields] == names
     assert all(len(f) == 11 and f[1] == "" and f[4] == "" and f[2] in "NIE" for f in fields)
-    sample = JIGSAWS_SAMPLE / "Suturing" / "meta_file_Suturing.txt"
-    if sample.is_file():  # the same tab layout as the real meta file
-        real = sample.read_bytes().decode("latin-1").split("\r\n")[0].split("\t")
-        assert len(real) == len(fields[0]) and [v == "" for v in real] == [v == "" for v in fields[0]]
+
+
+def test_meta_file_has_the_real_meta_file_layout(exported, jigsaws_suturing):
+    out, _ = exported
+    ours = (out / "Suturing" / "meta_file_Suturing.txt").read_bytes().decode().split("\r\n")[0].split("\t")
+    real = (jigsaws_suturing / "meta_file_Suturing.txt").read_bytes().decode("latin-1").split("\r\n")[0].split("\t")
+    assert len(real) == len(ours) and [v == "" for v in real] == [v == "" for v in ours]
 
 
 def test_video_frames_are_the_held_dataset_frames(dataset, exported):

@@ -1,15 +1,13 @@
 """Tests of stisenet.trial and stisenet.jigsaws.
 
 Facts about real data come from the JIGSAWS sample (Suturing, users B, C, D),
-found at ``<repo>/../shared/data/jigsaws-sample`` or at ``$STISE_JIGSAWS_SAMPLE``
-(the folder that holds ``Suturing``); those tests skip when it is absent.
+read through conftest's ``jigsaws_suturing`` fixture; those tests skip when it is absent.
 Format-error tests build small files in ``tmp_path`` and always run.
 """
 
 from __future__ import annotations
 
 import doctest
-import os
 import warnings
 from pathlib import Path
 
@@ -28,17 +26,11 @@ from stisenet.jigsaws import (
 )
 from stisenet.trial import Trial
 
-SAMPLE = Path(
-    os.environ.get("STISE_JIGSAWS_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample")
-)
-SUTURING = SAMPLE / "Suturing"
 
 
 @pytest.fixture(scope="module")
-def sample_trials():
-    if not SUTURING.is_dir():
-        pytest.skip(f"JIGSAWS sample not found at {SUTURING} (set STISE_JIGSAWS_SAMPLE)")
-    return read_jigsaws(SUTURING)
+def sample_trials(jigsaws_suturing):
+    return read_jigsaws(jigsaws_suturing)
 
 
 def _transcription_spans(path):
@@ -52,9 +44,9 @@ def _transcription_spans(path):
 
 
 # ------------------------------ the real sample ---------------------------- #
-def test_sample_trials_and_users(sample_trials):
+def test_sample_trials_and_users(sample_trials, jigsaws_suturing):
     ids = [t.id for t in sample_trials]
-    expected = sorted(p.stem for p in (SUTURING / "kinematics" / "AllGestures").glob("Suturing_*.txt"))
+    expected = sorted(p.stem for p in (jigsaws_suturing / "kinematics" / "AllGestures").glob("Suturing_*.txt"))
     assert ids == expected
     assert len(ids) == 14  # B002-B005, C001-C005, D001-D005
     assert {t.meta["surgeon"] for t in sample_trials} == {"B", "C", "D"}
@@ -138,10 +130,8 @@ def test_sample_has_no_video(sample_trials):
     assert all(t.meta["videos"] == {} for t in sample_trials)
 
 
-def test_sample_user_filter():
-    if not SUTURING.is_dir():
-        pytest.skip(f"JIGSAWS sample not found at {SUTURING}")
-    trials = read_jigsaws(SUTURING, users=["C"])
+def test_sample_user_filter(jigsaws_suturing):
+    trials = read_jigsaws(jigsaws_suturing, users=["C"])
     assert [t.id for t in trials] == [f"Suturing_C00{i}" for i in range(1, 6)]
 
 

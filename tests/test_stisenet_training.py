@@ -2,8 +2,8 @@
 
 The synthetic trials follow the JIGSAWS kinematics layout at 30 Hz; their state is readable from
 ``psm_left.pos_x`` (a clear function of the kinematics), so a tiny model must beat chance on
-held-out trials. The JIGSAWS smoke test reads the sample at ``<repo>/../shared/data/jigsaws-sample``
-or ``$STISE_JIGSAWS_SAMPLE`` and skips when it is absent.
+held-out trials. The JIGSAWS smoke test reads the sample through conftest's
+``jigsaws_suturing`` fixture and skips when it is absent.
 """
 
 from __future__ import annotations
@@ -44,9 +44,6 @@ from stisenet.windows import (
 
 torch.set_num_threads(1)
 
-SAMPLE = Path(
-    os.environ.get("STISE_JIGSAWS_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "jigsaws-sample")
-)
 COLUMNS = [f"{arm}.{f}" for arm in PSM_BLOCKS for f in MANIPULATOR_FIELDS] + ["psm_left.q.insertion", "ecm.pos_x"]
 STATES = ["S1", "S2", "S3"]
 EVENTS = ["camera_follow", "clutch"]
@@ -421,13 +418,10 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tmp_path):
 
 # (g) real JIGSAWS trials -------------------------------------------------------------------------
 
-def test_jigsaws_sample_kinematics_only_smoke(tmp_path):
-    suturing = SAMPLE / "Suturing"
-    if not suturing.is_dir():
-        pytest.skip(f"JIGSAWS sample not found at {suturing} (set STISE_JIGSAWS_SAMPLE)")
+def test_jigsaws_sample_kinematics_only_smoke(tmp_path, jigsaws_suturing):
     from stisenet.jigsaws import read_jigsaws
 
-    sample = read_jigsaws(suturing, users=["B", "C"])
+    sample = read_jigsaws(jigsaws_suturing, users=["B", "C"])
     train_set, held_out = sample[:3], sample[4:5]
     config = train_config(model=tiny_config(modalities=("kin",), t_obs=10, variant="no"), stride=10, batch_size=16)
     train(config, train_set, held_out, tmp_path, max_steps=6, progress=False)

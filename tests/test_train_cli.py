@@ -26,8 +26,6 @@ from stisenet.train import load_checkpoint
 from stisenet.unet import PAPER_CLASSES, UNet
 from stisenet.windows import WindowDataset
 
-from conftest import JIGSAWS_SAMPLE
-
 torch.set_num_threads(1)
 
 #: Small model sizes (the paper's defaults are for 256x256 images and long trials).
@@ -317,12 +315,11 @@ def test_the_stise_cli_reports_one_line(dataset, tmp_path, capsys, monkeypatch):
     assert "unknown variant" in capsys.readouterr().err and not (tmp_path / "run").exists()
 
 
-@pytest.mark.skipif(not (JIGSAWS_SAMPLE / "Suturing").is_dir(), reason="JIGSAWS sample not present")
-def test_jigsaws_kinematics_only_smoke(tmp_path):
+def test_jigsaws_kinematics_only_smoke(tmp_path, jigsaws_suturing):
     out = tmp_path / "run"
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"batch_size": 4, "stride": 50, "model": MODEL}))
-    stise_train("--data", f"jigsaws:{JIGSAWS_SAMPLE / 'Suturing'}", "--variant", "na", "--out", out,
+    stise_train("--data", f"jigsaws:{jigsaws_suturing}", "--variant", "na", "--out", out,
                 "--max-steps", 3, "--config", config, "--no-progress")
     stored = json.loads((out / "config.json").read_text())
     assert stored["train"]["model"]["modalities"] == ["kin"] and stored["trials"]["val"] == []
