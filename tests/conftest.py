@@ -1,4 +1,10 @@
-"""Shared fixtures. Rendering is headless (MUJOCO_GL=egl unless set)."""
+"""Shared fixtures. Rendering is headless (MUJOCO_GL=egl unless set).
+
+Tests of real data read the JIGSAWS sample through :func:`jigsaws_suturing`: the folder named by
+``$STISE_JIGSAWS_SAMPLE``, else the first of ``<repo>/data/jigsaws-sample`` (git-ignored; put or
+link a copy there) and ``<repo>/../shared/data/jigsaws-sample`` (a data folder kept beside the
+clone) that exists, holding ``Suturing/``. Without it they skip, and the reason names the variable.
+"""
 
 import json
 import os
@@ -12,7 +18,10 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE", REPO.parent / "shared" / "data" / "jigsaws-sample"))
+#: The folder that holds the JIGSAWS sample's ``Suturing/`` task folder.
+_SAMPLE_DEFAULTS = (REPO / "data" / "jigsaws-sample", REPO.parent / "shared" / "data" / "jigsaws-sample")
+JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE")
+                      or next((p for p in _SAMPLE_DEFAULTS if p.is_dir()), _SAMPLE_DEFAULTS[0]))
 
 
 @pytest.fixture
@@ -44,3 +53,13 @@ def small_dataset(tmp_path_factory) -> Path:
     splits = [json.loads(line)["split"] for line in (out / "index.jsonl").read_text().splitlines()]
     assert sorted(splits) == ["test", "train", "train", "train", "train", "val"]
     return out
+
+
+@pytest.fixture(scope="session")
+def jigsaws_suturing() -> Path:
+    """The JIGSAWS sample's ``Suturing`` folder; skips the test when it is absent."""
+    suturing = JIGSAWS_SAMPLE / "Suturing"
+    if not suturing.is_dir():
+        pytest.skip(f"JIGSAWS sample not found at {suturing}: set STISE_JIGSAWS_SAMPLE to the folder "
+                    f"that holds Suturing/")
+    return suturing
