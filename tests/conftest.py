@@ -24,6 +24,18 @@ JIGSAWS_SAMPLE = Path(os.environ.get("STISE_JIGSAWS_SAMPLE")
                       or next((p for p in _SAMPLE_DEFAULTS if p.is_dir()), _SAMPLE_DEFAULTS[0]))
 
 
+def fake_jigsaws(root: Path) -> Path:
+    """A two-trial JIGSAWS ``Suturing`` folder under `root` (users B and C, 90 frames of noise, G1 then G2)."""
+    task = root / "Suturing"
+    (task / "kinematics" / "AllGestures").mkdir(parents=True)
+    (task / "transcriptions").mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("Suturing_B001", "Suturing_C001"):
+        np.savetxt(task / "kinematics" / "AllGestures" / f"{name}.txt", rng.normal(size=(90, 76)), fmt="%.4f")
+        (task / "transcriptions" / f"{name}.txt").write_text("1 45 G1\n46 90 G2\n")
+    return task
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

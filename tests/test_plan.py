@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import fake_jigsaws
 from eval.metrics import METRICS, score_trials
 from eval.protocols import PROTOCOLS, make_splits
 from stisenet.config import StiseNetConfig
@@ -28,17 +29,6 @@ def make_trial(id_: str, meta: dict, *, events: bool = False, images: bool = Fal
                  state_names=["S1"], event_names=["clutch"] if events else [],
                  rgb_loader=(lambda: frames) if images else None,
                  mask_loader=(lambda: frames[..., 0]) if images else None)
-
-
-def fake_jigsaws(root: Path) -> Path:
-    task = root / "Suturing"
-    (task / "kinematics" / "AllGestures").mkdir(parents=True)
-    (task / "transcriptions").mkdir()
-    rng = np.random.default_rng(0)
-    for name in ("Suturing_B001", "Suturing_C001"):
-        np.savetxt(task / "kinematics" / "AllGestures" / f"{name}.txt", rng.normal(size=(90, 76)), fmt="%.4f")
-        (task / "transcriptions" / f"{name}.txt").write_text("1 45 G1\n46 90 G2\n")
-    return task
 
 
 def test_a_plan_resolves_everything_and_writes_nothing(tmp_path):

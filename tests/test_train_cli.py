@@ -31,7 +31,7 @@ from stisenet.train import load_checkpoint
 from stisenet.unet import PAPER_CLASSES, UNet
 from stisenet.windows import WindowDataset
 
-from conftest import REPO  # noqa: E402
+from conftest import REPO, fake_jigsaws  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -249,17 +249,6 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(kin_run, dataset, tmp_pa
 
 
 # (d) bad input: one-line errors, nothing written -------------------------------------------------
-
-def fake_jigsaws(root: Path) -> Path:
-    task = root / "Suturing"
-    (task / "kinematics" / "AllGestures").mkdir(parents=True)
-    (task / "transcriptions").mkdir()
-    rng = np.random.default_rng(0)
-    for name in ("Suturing_B001", "Suturing_C001"):
-        np.savetxt(task / "kinematics" / "AllGestures" / f"{name}.txt", rng.normal(size=(90, 76)), fmt="%.4f")
-        (task / "transcriptions" / f"{name}.txt").write_text("1 45 G1\n46 90 G2\n")
-    return task
-
 
 def test_bad_input_gives_one_line_errors_and_writes_nothing(dataset, config_file, kin_run, tmp_path):
     out = tmp_path / "run"
