@@ -22,6 +22,16 @@ from generators.fileio import atomic_write_text
 from generators.format import dataset_header, index_line
 from generators.spec import DatasetSpec, EpisodePlan, SpecError, plan_episodes
 
+def check_executor(workers: int, executor: str) -> None:
+    """Refuse a bad ``--workers`` / ``--executor`` (or Ray not installed) before anything is written."""
+    if workers < 1:
+        raise SpecError(f"--workers must be >= 1, got {workers}")
+    if executor not in ("local", "ray"):
+        raise SpecError(f"--executor must be local or ray, got {executor!r}")
+    if executor == "ray":
+        require("ray", "ray", "for --executor ray")
+
+
 def write_dataset(spec: DatasetSpec, out: str | Path, *, workers: int = 1, executor: str = "local",
                   ray_address: str | None = None, progress: bool = True,
                   plans: list[EpisodePlan] | None = None) -> Path:
@@ -38,12 +48,7 @@ def write_dataset(spec: DatasetSpec, out: str | Path, *, workers: int = 1, execu
     plans : list of EpisodePlan, optional
         Episodes to generate instead of ``plan_episodes(spec)`` (sweeps pass theirs).
     """
-    if workers < 1:
-        raise SpecError(f"--workers must be >= 1, got {workers}")
-    if executor not in ("local", "ray"):
-        raise SpecError(f"--executor must be local or ray, got {executor!r}")
-    if executor == "ray":
-        require("ray", "ray", "for --executor ray")  # before anything is written
+    check_executor(workers, executor)
     plans = plan_episodes(spec) if plans is None else plans
     out = Path(out)
     prepare_output(out, dataset_header(spec))

@@ -15,11 +15,10 @@ Output::
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
-from generators.dataset import write_dataset
-from generators.fileio import DataError
+from generators.dataset import check_executor, write_dataset
+from generators.fileio import DataError, atomic_write_text
 from generators.spec import DatasetSpec, SpecError
 
 
@@ -87,15 +86,14 @@ def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, 
         base["nuisance"] = {k: v for k, v in base.get("nuisance", {}).items() if k not in swept}
         specs.insert(0, ("nominal", None, "nominal", DatasetSpec.from_dict(base)))
 
+    check_executor(workers, executor)
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "factor": "*" if all_factors else factor,
         "levels": [{"name": name, "value": value, "dataset": folder} for folder, name, value, _ in specs],
         "base_spec": spec.to_dict(),
     }
-    tmp = out / ".sweep.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, out / "sweep.json")
+    atomic_write_text(out / "sweep.json", json.dumps(manifest, indent=1))
     for folder, _, _, level_spec in specs:
         write_dataset(level_spec, out / folder, workers=workers, executor=executor, progress=progress)
     return out

@@ -49,6 +49,7 @@ import json
 import sys
 from pathlib import Path
 
+from generators.extras import require
 from stisebench.common import CliError, load_config, parse_list, write_resolved
 
 __all__ = ["add_cluster", "add_report", "add_robustness"]
@@ -240,6 +241,8 @@ def run_robustness(args) -> int:
 
     s = _settings(args, ROBUSTNESS_DEFAULTS, "robustness")
     runs, sweeps, names, reference = _robustness_inputs(s)
+    if not s["no_umap"]:  # before hours of scoring, not at the figures
+        require("umap", "umap", "for the UMAP figures; --no-umap skips them")
     device = _device(s["device"])
     models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
     result = evaluate_robustness(models, sweeps, reference=reference, split=s["split"],

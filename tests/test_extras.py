@@ -26,6 +26,15 @@ def test_executor_ray_without_ray_names_the_extra(without, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_sweep_executor_ray_without_ray_writes_nothing(without, tmp_path, capsys):
+    without("ray")
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--preset", "tiny", "--factor", "light.intensity", "--severities", "1",
+                 "--out", str(out), "--executor", "ray", "--no-progress"]) == 2
+    assert "pip install stisebench[ray]" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_view_without_rerun_names_the_extra(without, tmp_path, capsys):
     without("rerun")
     assert main(["view", str(tmp_path / "episode")]) == 2
