@@ -373,6 +373,19 @@ def read_jigsaws(
         raise FileNotFoundError(f"JIGSAWS task folder not found: {root}")
     if camera not in CAMERAS:
         raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {camera!r}")
+    meta_tables: dict[str, dict[str, dict[str, Any]]] = {}
+    trials = []
+    for file, match in _trial_files(root, users):
+        task = match["task"]
+        if task not in meta_tables:
+            meta_file = root / f"meta_file_{task}.txt"
+            meta_tables[task] = _read_meta(meta_file) if meta_file.is_file() else {}
+        trials.append(_read_trial(root, file, match, meta_tables[task], camera))
+    return trials
+
+
+def _trial_files(root: Path, users: Iterable[str] | None) -> list[tuple[Path, re.Match]]:
+    """The kinematics files of `root`'s trials (of `users`, where given), sorted, with their name matches."""
     wanted = None if users is None else set(users)
     if wanted is not None:
         bad = sorted(u for u in wanted if not (isinstance(u, str) and re.fullmatch(r"[A-Z]", u)))
@@ -393,55 +406,50 @@ def read_jigsaws(
         if missing:
             raise ValueError(f"no trials of user(s) {', '.join(sorted(missing))} in {kinematics_dir}")
         found = [(file, match) for file, match in found if match["user"] in wanted]
+    return found
 
-    meta_tables: dict[str, dict[str, dict[str, Any]]] = {}
-    trials = []
-    for file, match in found:
-        name, task = file.stem, match["task"]
-        if task not in meta_tables:
-            meta_file = root / f"meta_file_{task}.txt"
-            meta_tables[task] = _read_meta(meta_file) if meta_file.is_file() else {}
-        kinematics = _read_kinematics(file)
-        n_frames = kinematics.shape[0]
-        transcription = root / "transcriptions" / file.name
-        if transcription.is_file():
-            state = _read_transcription(transcription, n_frames)
-        else:
-            state = np.full(n_frames, -1, dtype=np.int64)
-        videos = {
-            cam: str(video)
-            for cam in CAMERAS
-            if (video := root / "video" / f"{name}_{cam}.avi").is_file()
-        }
-        rating = meta_tables[task].get(name, {"skill_level": None, "grs_total": None, "grs": None})
-        meta = {
-            "surgeon": match["user"],
-            "user": match["user"],
-            "technique": None,
-            "fps": FPS,
-            "task": task,
-            "repetition": int(match["repetition"]),
-            **rating,
-            "source": "jigsaws",
-            "kinematics_file": str(file),
-            "transcription_file": str(transcription) if transcription.is_file() else None,
-            "videos": videos,
-        }
-        trials.append(
-            Trial(
-                id=name,
-                kinematics=kinematics,
-                state=state,
-                events=None,
-                meta=meta,
-                kinematics_columns=list(KINEMATICS_COLUMNS),
-                state_names=list(STATE_NAMES),
-                rgb_loader=(
-                    functools.partial(load_video, videos[camera], n_frames) if camera in videos else None
-                ),
-            )
-        )
-    return trials
+
+def _read_trial(root: Path, file: Path, match: re.Match, ratings: dict, camera: str) -> Trial:
+    """One trial: its kinematics `file`, its transcription and videos where present, its meta-file rating."""
+    name = file.stem
+    kinematics = _read_kinematics(file)
+    n_frames = kinematics.shape[0]
+    transcription = root / "transcriptions" / file.name
+    if transcription.is_file():
+        state = _read_transcription(transcription, n_frames)
+    else:
+        state = np.full(n_frames, -1, dtype=np.int64)
+    videos = {
+        cam: str(video)
+        for cam in CAMERAS
+        if (video := root / "video" / f"{name}_{cam}.avi").is_file()
+    }
+    rating = ratings.get(name, {"skill_level": None, "grs_total": None, "grs": None})
+    meta = {
+        "surgeon": match["user"],
+        "user": match["user"],
+        "technique": None,
+        "fps": FPS,
+        "task": match["task"],
+        "repetition": int(match["repetition"]),
+        **rating,
+        "source": "jigsaws",
+        "kinematics_file": str(file),
+        "transcription_file": str(transcription) if transcription.is_file() else None,
+        "videos": videos,
+    }
+    return Trial(
+        id=name,
+        kinematics=kinematics,
+        state=state,
+        events=None,
+        meta=meta,
+        kinematics_columns=list(KINEMATICS_COLUMNS),
+        state_names=list(STATE_NAMES),
+        rgb_loader=(
+            functools.partial(load_video, videos[camera], n_frames) if camera in videos else None
+        ),
+    )
 
 
 def louo_splits(trials: Sequence[Trial]) -> list[tuple[str, list[str], list[str]]]:
