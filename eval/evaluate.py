@@ -2,10 +2,12 @@
 
 For every split of the protocol (``eval.protocols``), every model (the variants of
 :mod:`stisenet.variants`: ``stisenet``, ``no``, ``na`` and the kinematics-only baselines) and
-every setting (causal, non-causal), one model is trained on the split's training trials with the same budget (``max_steps`` updates,
-same batch size and seed) and scored on its test trials. Metrics are computed per test trial
+every setting (causal, non-causal), one model is trained on the split's training trials with
+the same budget (``max_steps`` updates, same batch size and seed) and scored on its test trials. Metrics are computed per test trial
 (frame accuracy, segmental edit score, F1@{10,25,50}; ``eval.metrics``), averaged over the
-trials of a split, then averaged over splits (mean and standard deviation across splits).
+trials of a split, then averaged over splits (mean and standard deviation across splits). Outside models
+(``predictors``, :mod:`eval.predictor`) are built per split from its training trials and scored
+the same way, through the same predictor protocol as the trained runs.
 
 Output folder::
 
@@ -18,13 +20,15 @@ Output folder::
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from eval.metrics import METRICS, score_trials
+from eval.predictor import as_predictor, call_factory, predict_labels
 from eval.protocols import Split, make_splits  # noqa: F401 (make_splits: part of this module's API)
 from generators.fileio import atomic_write_text
 from stisenet.variants import BASELINES, VARIANTS
@@ -46,24 +50,36 @@ def model_config(base, model: str, causal: bool, has_events: bool):
     return replace(base, model=replace(m, variant=model, causal=causal, modalities=modalities), **visual)
 
 
+def score_predictor(predictor, test_trials, name: str = "model") -> dict:
+    """Metrics of a :class:`eval.predictor.Predictor` on test trials (per trial, then mean), and ``n_trials``."""
+    preds = [predict_labels(predictor, t, len(t.state_names), name) for t in test_trials]
+    scores = score_trials(preds, [t.state for t in test_trials])
+    scores["n_trials"] = len(test_trials)
+    return scores
+
+
 def _score_run(run_dir: Path, test_trials) -> dict:
     from stisenet.run import load_run
 
     cache = run_dir / "scores.json"
     if cache.exists():
         return json.loads(cache.read_text())
-    model = load_run(run_dir)
-    preds = [model.predict_trial(t) for t in test_trials]
-    scores = score_trials(preds, [t.state for t in test_trials])
-    scores["n_trials"] = len(test_trials)
+    scores = score_predictor(as_predictor(load_run(run_dir)), test_trials, run_dir.name)
     atomic_write_text(cache, json.dumps(scores, indent=1))
     return scores
 
 
+def _outside_predictor(factory, train_trials, name: str):
+    """The predictor of one split: ``factory`` called with the training trials, or a Predictor as it is."""
+    if not isinstance(factory, type) and callable(getattr(factory, "predict", None)):
+        return factory
+    return call_factory(factory, f"model {name!r}", list(train_trials))
+
+
 def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path, *, models=MODELS,
              settings=tuple(SETTINGS), max_steps: int = 500, device: str = "cpu", progress: bool = True,
-             protocol: str = "") -> dict:
-    """Train every (split, model, setting) and write the tables; rerunning resumes.
+             protocol: str = "", predictors: Mapping[str, Any] | None = None) -> dict:
+    """Train every (split, model, setting), score outside predictors, and write the tables; rerunning resumes.
 
     Parameters
     ----------
@@ -73,6 +89,16 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     base_config : stisenet.train.TrainConfig
         Shared by every run; each row changes only the variant, the setting and (for the
         kinematics-only baselines) the modalities.
+    models : sequence of str
+        Variants of this project to train and score (may be empty when ``predictors`` are given).
+    predictors : mapping of str to callable or Predictor, optional
+        Outside models, name -> a factory called once per split with that split's training trials
+        (a list of Trial) that returns a :class:`eval.predictor.Predictor`, or a Predictor used as
+        it is on every split (a model trained elsewhere). Each is scored on every split's test
+        trials exactly as the trained runs are; its row goes to the ``causal`` table when it says
+        ``causal = True``, else to ``non-causal`` (docs/predictors.md). Outside models are scored
+        before the split's runs train, so a bad one stops the evaluation early; their scores are
+        not cached.
     """
     from stisenet.train import train
 
@@ -82,6 +108,11 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     bad = [s for s in settings if s not in SETTINGS]
     if bad:
         raise ValueError(f"unknown setting(s) {bad}; use causal and/or non-causal")
+    predictors = dict(predictors or {})
+    clash = sorted(set(predictors) & set(models))
+    if clash or not (models or predictors):
+        raise ValueError(f"outside models named like variants: {clash}; rename them" if clash
+                         else "no model to evaluate")
     by_id = {t.id: t for t in trials}
     has_events = all(t.events is not None and t.events.shape[1] > 0 for t in trials)
     out = Path(out)
@@ -89,6 +120,10 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     for split in splits:
         train_trials = [by_id[i] for i in split.train_ids]
         test_trials = [by_id[i] for i in split.test_ids]
+        for name, factory in predictors.items():
+            predictor = _outside_predictor(factory, train_trials, name)
+            setting = "causal" if getattr(predictor, "causal", False) else "non-causal"
+            scores.setdefault((setting, name), []).append(score_predictor(predictor, test_trials, name))
         for setting in settings:
             for model in models:
                 cfg = model_config(base_config, model, SETTINGS[setting], has_events)
@@ -97,10 +132,13 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
                 if not done.exists():
                     train(cfg, train_trials, None, run_dir, max_steps=max_steps, device=device, progress=progress)
                 scores.setdefault((setting, model), []).append(_score_run(run_dir, test_trials))
+    names = list(models) + list(predictors)
     tables = []
-    for setting in settings:
+    for setting in list(settings) + [s for s in SETTINGS if s not in settings]:
+        if not any(key[0] == setting for key in scores):
+            continue  # an outside model's setting not asked for, or no row at all
         rows = []
-        for model in models:
+        for model in (m for m in names if (setting, m) in scores):
             per_split = scores[(setting, model)]
             row = {"model": model}
             for m in METRICS:
@@ -109,7 +147,7 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
                 row[f"{m}_std"] = round(float(values.std()), 2)
             rows.append(row)
         tables.append({"setting": setting, "rows": rows})
-    result = {"protocol": protocol, "splits": [s.name for s in splits], "models": list(models),
+    result = {"protocol": protocol, "splits": [s.name for s in splits], "models": names,
               "max_steps": max_steps, "averaging": "per test trial, then mean over trials, then mean over splits",
               "tables": tables}
     out.mkdir(parents=True, exist_ok=True)

@@ -7,8 +7,10 @@ measures, per model, per factor, per level:
 
 **Scores.** Frame accuracy, edit score and F1@{10,25,50} (:mod:`eval.metrics`), each computed per
 trial and then averaged over the trials of the level, unweighted (exactly
-:func:`eval.metrics.score_trials`). Predictions are whole-trial, at the trial's own frame rate
-(:meth:`stisenet.run.RunModel.trial_outputs`, the windows of ``trial_logits``). The error is
+:func:`eval.metrics.score_trials`). Every model is read through the predictor protocol
+(:mod:`eval.predictor`): predictions are whole-trial, at the trial's own frame rate (for a
+trained run :meth:`stisenet.run.RunModel.trial_outputs`, the windows of ``trial_logits``); codes
+are one row per frame at the predictor's ``code_fps`` (a run's model rate). The error is
 ``100 - accuracy``.
 
 **Corruption error** (Hendrycks & Dietterich's ImageNet-C): per factor f and model m,
@@ -20,7 +22,7 @@ reference model is ``reference`` when given, else the first run of variant ``"na
 non-adversarial ablation, ImageNet-C's AlexNet), else the first run; its CE is 1 by
 construction (None where its summed error is 0).
 
-**Drift** of e1 and e2 (variants with codes): for a trial rendered at the nominal level (codes
+**Drift** of e1 and e2 (models with codes): for a trial rendered at the nominal level (codes
 C, one row per model frame) and at level s (codes P of the same frames), the mean over frames of
 ``||P_t - C_t||_2``, averaged over trials, divided by the clean codes' spread: the root mean
 squared distance of all clean codes (every frame of every trial) to their mean. 0 means the code
@@ -53,10 +55,11 @@ from typing import Any
 import numpy as np
 
 from eval.metrics import METRICS, score_trials
+from eval.predictor import EXTERNAL, as_predictor, check_codes, has_codes, predict_labels
 from generators.sweep import load_sweep
 from stisenet.data import open_dataset
 from stisenet.variants import REFERENCE
-from stisenet.windows import model_frame_of, resample_indices
+from stisenet.windows import resample_indices
 
 __all__ = [
     "FORMAT_VERSION",
@@ -147,7 +150,7 @@ class _Rendering:
     """What one model gives on one trial at one level."""
 
     pred: np.ndarray  # (T,) at the trial's rate
-    codes: dict[str, np.ndarray] | None  # e1/e2 (n, D) at the model rate, None for variant "na"
+    codes: dict[str, np.ndarray] | None  # e1/e2 (n, D) at the predictor's code rate, None without codes
 
 
 def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *, reference: str | None = None,
@@ -158,8 +161,10 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
 
     Parameters
     ----------
-    runs : mapping of str to RunModel or path
-        Model name -> a loaded run (:func:`stisenet.run.load_run`) or a run folder.
+    runs : mapping of str to Predictor, RunModel or path
+        Model name -> any :class:`eval.predictor.Predictor` (an outside model), a loaded run
+        (:func:`stisenet.run.load_run`) or a run folder; every one is scored through the
+        predictor protocol (docs/predictors.md).
     sweeps : sequence of str or pathlib.Path
         Sweep folders; a factor may appear in one of them only.
     reference : str, optional
@@ -190,7 +195,8 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
     dict
         ``format_version``; ``averaging`` (how metrics are averaged, in words); ``metrics``;
         ``error`` (its definition); ``reference`` (model name) and ``reference_rule``;
-        ``models``: name -> {``run``, ``variant``, ``modalities``, ``causal``, ``has_codes``};
+        ``models``: name -> {``run``, ``variant``, ``modalities``, ``causal``, ``has_codes``} (an
+        outside predictor's ``run`` is None, its ``variant`` ``"external"`` unless it says);
         ``sweeps``: list of {``path``, ``nominal`` (dataset or None), ``factors``};
         ``factors``: factor -> {``sweep``, ``levels``, ``ce``, ``relative_ce``, ``probe``} where
         ``levels`` lists the nominal level first (when the sweep has one), each
@@ -208,7 +214,8 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
     ------
     ValueError
         On no runs, an unknown reference, a factor in two sweeps, levels with different
-        episodes, a level without trials, or a run that cannot read the trials.
+        episodes, a level without trials, or a run that cannot read the trials;
+        :class:`eval.predictor.PredictorError` (a ValueError) on a predictor's unusable output.
     """
     if not runs:
         raise ValueError("no runs to evaluate")
@@ -216,14 +223,14 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
         raise ValueError("no sweep to evaluate on")
     if probe_frames < 2 or folds < 2:
         raise ValueError(f"probe_frames and folds must be >= 2, got {probe_frames} and {folds}")
-    models, paths = _load_runs(runs, device)
+    models, paths = _load_runs(runs, device, batch_size)
     names = list(models)
-    variants = {n: m.model.config.variant for n, m in models.items()}
+    variants = {n: getattr(m, "variant", EXTERNAL) for n, m in models.items()}
     reference, rule = _reference(reference, variants)
-    has_codes = {n: getattr(m.model, "E", None) is not None for n, m in models.items()}  # no e1/e2: "na", baselines
+    codes_of = {n: has_codes(m) for n, m in models.items()}  # no e1/e2: "na", baselines, most outside models
     plan = _sweep_plan(sweeps)
     datasets = _open_levels(plan, split, models)
-    renderings, gts = _render_all(datasets, models, has_codes, batch_size, progress)
+    renderings, gts = _render_all(datasets, models, codes_of, progress)
 
     result: dict[str, Any] = {
         "format_version": FORMAT_VERSION,
@@ -232,35 +239,45 @@ def evaluate_robustness(runs: Mapping[str, Any], sweeps: Sequence[str | Path], *
         "error": "100 - accuracy (frame accuracy, percent)",
         "reference": reference,
         "reference_rule": rule,
-        "models": {n: {"run": paths[n], "variant": variants[n], "modalities": list(models[n].spec.modalities),
-                       "causal": bool(models[n].model.config.causal), "has_codes": has_codes[n]} for n in names},
+        "models": {n: {"run": paths[n], "variant": variants[n], "modalities": _optional_list(models[n], "modalities"),
+                       "causal": getattr(models[n], "causal", None), "has_codes": codes_of[n]} for n in names},
         "sweeps": [{"path": p, "nominal": nom.dataset if nom else None, "factors": list(f)} for p, nom, f in plan],
     }
-    result["factors"], cleans = _score_factors(plan, renderings, gts, has_codes, reference,
+    result["factors"], cleans = _score_factors(plan, renderings, gts, codes_of, reference,
                                                probe=(probe_frames, folds, seed))
     result["summary"] = _summary(result, names, cleans)
     first_nominal = plan[0][1]
     if keep_nominal_codes and first_nominal is not None:
         trials = datasets[first_nominal.dataset]
         result["_nominal_codes"] = {
-            n: [(t.id, r.codes["e1"], r.codes["e2"],
-                 t.state[resample_indices(t.n_frames, t.meta["fps"], models[n].spec.fps)])
+            n: [(t.id, r.codes["e1"], r.codes["e2"], _code_states(t, models[n]))
                 for t, r in zip(trials, renderings[first_nominal.dataset][n])]
-            for n in names if has_codes[n]}
+            for n in names if codes_of[n]}
     return result
 
 
-def _score_factors(plan, renderings, gts, has_codes: dict[str, bool], reference: str,
+def _optional_list(predictor, attr: str) -> list | None:
+    value = getattr(predictor, attr, None)
+    return None if value is None else list(value)
+
+
+def _code_states(trial, predictor) -> np.ndarray:
+    """The trial's states at the rows of the predictor's codes (its ``code_fps``, else every frame)."""
+    fps = getattr(predictor, "code_fps", None)
+    return trial.state if fps is None else trial.state[resample_indices(trial.n_frames, trial.meta["fps"], fps)]
+
+
+def _score_factors(plan, renderings, gts, codes_of: dict[str, bool], reference: str,
                    probe: tuple[int, int, int]) -> tuple[dict[str, dict], list[dict]]:
     """The ``factors`` entry of the result, and the nominal level's entry of every sweep that has one.
 
     ``probe`` is (probe_frames, folds, seed) of the nuisance probe.
     """
-    names = list(has_codes)
+    names = list(codes_of)
     factors_out: dict[str, dict] = {}
     cleans = []
     for sweep_path, nominal, factors in plan:
-        clean = (renderings[nominal.dataset], _spreads(renderings[nominal.dataset], has_codes)) if nominal else None
+        clean = (renderings[nominal.dataset], _spreads(renderings[nominal.dataset], codes_of)) if nominal else None
         nominal_entry = _level_entry(nominal, renderings, gts, names, clean) if nominal else None
         if nominal:
             cleans.append(nominal_entry)
@@ -274,13 +291,14 @@ def _score_factors(plan, renderings, gts, has_codes: dict[str, bool], reference:
                 "ce": _ce(entries, names, reference, relative=False),
                 "relative_ce": _ce(entries, names, reference, relative=True),
                 "probe": {n: (_probe([renderings[lv.dataset][n] for lv in factor_levels], *probe)
-                              if has_codes[n] else None) for n in names},
+                              if codes_of[n] else None) for n in names},
             }
     return factors_out, cleans
 
 
-def _load_runs(runs: Mapping[str, Any], device: str) -> tuple[dict[str, Any], dict[str, str | None]]:
-    """Name -> loaded run, and name -> run folder (None for a run given loaded)."""
+def _load_runs(runs: Mapping[str, Any], device: str,
+               batch_size: int) -> tuple[dict[str, Any], dict[str, str | None]]:
+    """Name -> Predictor (run folders loaded, RunModels wrapped), and name -> run folder (None if given loaded)."""
     from stisenet.run import load_run
 
     models: dict[str, Any] = {}
@@ -291,7 +309,7 @@ def _load_runs(runs: Mapping[str, Any], device: str) -> tuple[dict[str, Any], di
             run = load_run(run, device=device)
         else:
             paths[name] = None
-        models[name] = run
+        models[name] = as_predictor(run, batch_size=batch_size, name=name)
     return models, paths
 
 
@@ -339,15 +357,16 @@ def _open_levels(plan, split, models: dict[str, Any]) -> dict[str, Any]:
             if other != ids[0]:
                 raise ValueError(f"sweep {sweep_path}: {lv.dataset} holds other episodes than {levels[0].dataset}")
     first = datasets[next(iter(datasets))][0]
-    for name, run in models.items():
-        if list(first.state_names) != run.state_names:
-            raise ValueError(f"run {name!r} predicts other states than the sweep labels "
-                             f"({len(run.state_names)} vs {len(first.state_names)}); "
-                             "use runs trained on this vocabulary")
+    for name, model in models.items():
+        vocabulary = getattr(model, "state_names", None)
+        if vocabulary is not None and list(first.state_names) != list(vocabulary):
+            raise ValueError(f"model {name!r} predicts other states than the sweep labels "
+                             f"({len(vocabulary)} vs {len(first.state_names)}); "
+                             "use models trained on this vocabulary")
     return datasets
 
 
-def _render_all(datasets: dict[str, Any], models: dict[str, Any], has_codes: dict[str, bool], batch_size: int,
+def _render_all(datasets: dict[str, Any], models: dict[str, Any], codes_of: dict[str, bool],
                 progress: bool) -> tuple[dict[str, dict[str, list[_Rendering]]], dict[str, list[np.ndarray]]]:
     """Every model on every trial of every level: dataset -> model -> renderings, and dataset -> states."""
     from tqdm.auto import tqdm
@@ -361,26 +380,19 @@ def _render_all(datasets: dict[str, Any], models: dict[str, Any], has_codes: dic
             gts[path] = []
             for trial in trials:
                 gts[path].append(trial.state)
-                for name, run in models.items():
-                    renderings[path][name].append(_render(run, trial, has_codes[name], batch_size))
+                for name, model in models.items():
+                    pred = predict_labels(model, trial, len(trial.state_names), name)
+                    codes = check_codes(model, trial, name) if codes_of[name] else None
+                    renderings[path][name].append(_Rendering(pred, codes))
                 bar.update(1)
     return renderings, gts
 
 
-def _render(run, trial, with_codes: bool, batch_size: int) -> _Rendering:
-    keys = ("logits", "e1", "e2") if with_codes else ("logits",)
-    out = run.trial_outputs(trial, keys, batch_size=batch_size, model_rate=True)
-    frame = model_frame_of(trial.n_frames, trial.meta["fps"], run.spec.fps)
-    pred = out["logits"].argmax(-1).cpu().numpy().astype(np.int64)[frame]
-    codes = {k: out[k].float().cpu().numpy() for k in ("e1", "e2")} if with_codes else None
-    return _Rendering(pred, codes)
-
-
-def _spreads(clean: dict[str, list[_Rendering]], has_codes: dict[str, bool]) -> dict[str, dict[str, float]]:
+def _spreads(clean: dict[str, list[_Rendering]], codes_of: dict[str, bool]) -> dict[str, dict[str, float]]:
     """Per model and code: RMS distance of all clean codes to their mean."""
     out = {}
     for name, rendered in clean.items():
-        if not has_codes[name]:
+        if not codes_of[name]:
             continue
         out[name] = {}
         for code in ("e1", "e2"):
