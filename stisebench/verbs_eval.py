@@ -5,7 +5,8 @@
     stise cluster --data URI [--k-min 2] [--k-max 8] [--hz 2] [--radius 0.1] [--n-init 5] [--seed 0]
                   [--split train|val|test|all] [--columns C1,C2,...] [--normalize trial|global|none]
                   [--out DIR] [--config FILE] [--no-progress]
-    stise robustness --runs RUN1,RUN2,... --sweep DIR[,DIR...] --out DIR [--reference RUN]
+    stise robustness [--runs RUN1,RUN2,...] [--model MODULE:FACTORY ...] --sweep DIR[,DIR...] --out DIR
+                  [--reference RUN_OR_NAME]
                   [--split S] [--probe-frames 200] [--folds 5] [--seed 0] [--umap-unit segment|frame]
                   [--no-umap] [--device cpu] [--batch-size 64] [--config FILE] [--no-progress]
     stise report RUN_DIR [--out report.html]
@@ -35,9 +36,12 @@ Sakoe-Chiba band.
 or a note), ``accuracy.png`` (accuracy against level, a panel per factor, a line per model),
 ``drift.png`` (drift of e1 and e2 against level) and, unless ``--no-umap``, for every run with
 codes ``umap_<model>.json`` / ``umap_<model>.png`` (:mod:`eval.representation`, on the first
-sweep's nominal level). Models are named by their run folder's name (made unique with ``-2``,
-``-3`` ... when two folders share one); ``--reference`` takes a run folder of ``--runs`` or such
-a name.
+sweep's nominal level). ``--model MODULE:FACTORY`` (repeatable, or comma-separated) adds outside
+models: MODULE is a ``.py`` file or an importable module, ``FACTORY()`` is called with no
+arguments and returns a :class:`eval.predictor.Predictor` (docs/predictors.md). Runs are named by
+their folder's name, outside models by the file's stem or the module's last part (each made
+unique with ``-2``, ``-3`` ... when two share one); ``--reference`` takes a run folder of
+``--runs`` or such a name.
 
 ``stise report RUN_DIR`` writes one self-contained HTML page (:mod:`eval.report`), by default
 ``RUN_DIR/report.html``.
@@ -189,7 +193,7 @@ def _cluster_config(s: dict, n_trials: int):
 
 # ------------------------------------------------------------------ stise robustness -------------
 
-ROBUSTNESS_DEFAULTS = {"runs": None, "sweep": None, "out": None, "reference": None, "split": None,
+ROBUSTNESS_DEFAULTS = {"runs": None, "model": None, "sweep": None, "out": None, "reference": None, "split": None,
                        "probe_frames": 200, "folds": 5, "seed": 0, "umap_unit": "segment", "no_umap": False,
                        "device": "cpu", "batch_size": 64}
 
@@ -198,12 +202,16 @@ def add_robustness(sub) -> None:
     """Register ``stise robustness`` on an argparse sub-parser collection."""
     from stisenet.variants import REFERENCE
 
-    p = sub.add_parser("robustness", help="score trained runs on every level of nuisance sweeps",
+    p = sub.add_parser("robustness", help="score trained runs and outside models on every level of nuisance "
+                                          "sweeps",
                        description="Per model, factor and level: accuracy, edit, F1@{10,25,50} (per trial, then "
                                    "mean), corruption error against a reference run (mCE), drift of e1 and e2 "
                                    "from the clean rendering, and a linear probe of the level from e1 vs e2. "
                                    "Writes robustness.json, accuracy.png, drift.png and UMAP figures.")
     p.add_argument("--runs", help="comma-separated training run folders")
+    p.add_argument("--model", action="append",
+                   help="an outside model as MODULE:FACTORY (a .py file or importable module; FACTORY() "
+                        "returns a Predictor, docs/predictors.md); repeatable or comma-separated")
     p.add_argument("--sweep", help="sweep folder (stise sweep), or several, comma-separated")
     p.add_argument("--out", help="output folder")
     p.add_argument("--reference", help=f"run folder or name of the CE reference (default: the first "
@@ -222,44 +230,43 @@ def add_robustness(sub) -> None:
     p.set_defaults(func=run_robustness)
 
 
-def _model_names(runs: list[Path]) -> list[str]:
-    names: list[str] = []
-    for run in runs:
-        base = run.resolve().name or "run"
-        name, i = base, 1
-        while name in names:
-            i += 1
-            name = f"{base}-{i}"
-        names.append(name)
-    return names
-
-
 def run_robustness(args) -> int:
     """``stise robustness``: see the module notes."""
+    from eval.predictor import call_factory, check_signature, load_factory
     from eval.robustness import evaluate_robustness, plot_accuracy, plot_drift
+    from stisenet.data import open_dataset
     from stisenet.run import load_run
 
     s = _settings(args, ROBUSTNESS_DEFAULTS, "robustness")
-    runs, sweeps, names, reference = _robustness_inputs(s)
+    runs, specs, sweeps, names, reference = _robustness_inputs(s)
+    factories = [load_factory(spec) for spec in specs]
+    for spec, factory in zip(specs, factories):
+        check_signature(factory, f"--model {spec!r}")  # before any model is loaded or built
     if not s["no_umap"]:  # before hours of scoring, not at the figures
         require("umap", "umap", "for the UMAP figures; --no-umap skips them")
     device = _device(s["device"])
     models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
+    models |= {n: call_factory(factory, f"--model {spec!r}")
+               for n, spec, factory in zip(names[len(runs):], specs, factories)}
     result = evaluate_robustness(models, sweeps, reference=reference, split=s["split"],
                                  probe_frames=int(s["probe_frames"]), folds=int(s["folds"]), seed=int(s["seed"]),
                                  batch_size=int(s["batch_size"]), progress=_progress_default(args),
                                  keep_nominal_codes=not s["no_umap"])
-    for name, run in zip(names, runs):
-        result["models"][name]["run"] = str(run.resolve())
+    sources = dict(zip(names, [str(r.resolve()) for r in runs] + specs))
+    for name in names[:len(runs)]:
+        result["models"][name]["run"] = sources[name]
+    for name, spec in zip(names[len(runs):], specs):
+        result["models"][name]["factory"] = spec
     out = Path(s["out"])
     out.mkdir(parents=True, exist_ok=True)
     codes = result.pop("_nominal_codes", {})
-    result["representation"] = {name: _representation(name, result, codes, models[name], s, out) for name in names}
+    state_names = open_dataset(result["sweeps"][0]["nominal"]).header["state_names"] if codes else []
+    result["representation"] = {name: _representation(name, result, codes, state_names, s, out) for name in names}
     _write_json(out / "robustness.json", result)
     plot_accuracy(result, out / "accuracy.png")
     drift = plot_drift(result, out / "drift.png")
-    write_resolved(out, "robustness", s | {"runs": [str(r) for r in runs], "sweep": [str(x) for x in sweeps],
-                                           "models": dict(zip(names, (str(r.resolve()) for r in runs))),
+    write_resolved(out, "robustness", s | {"runs": [str(r) for r in runs], "model": specs,
+                                           "sweep": [str(x) for x in sweeps], "models": sources,
                                            "reference": result["reference"], "device": str(device)})
     print(f"reference: {result['reference']} ({result['reference_rule']})")
     for name in names:
@@ -273,12 +280,18 @@ def run_robustness(args) -> int:
     return 0
 
 
-def _robustness_inputs(s: dict) -> tuple[list[Path], list[Path], list[str], str | None]:
-    """The run folders, the sweep folders, the runs' model names and the reference's name, all checked."""
+def _robustness_inputs(s: dict) -> tuple[list[Path], list[str], list[Path], list[str], str | None]:
+    """The run folders, the outside models' specs, the sweep folders, the model names (runs, then
+    outside models) and the reference's name, all checked."""
+    from eval.predictor import spec_name, unique_names
+
     runs = [Path(r) for r in (parse_list(s["runs"], str) if isinstance(s["runs"], str) else s["runs"] or [])]
+    given = [s["model"]] if isinstance(s["model"], str) else s["model"] or []
+    specs = [spec for item in given for spec in parse_list(item, str)]
     sweeps = [Path(x) for x in (parse_list(s["sweep"], str) if isinstance(s["sweep"], str) else s["sweep"] or [])]
-    if not runs:
-        raise CliError("give the trained runs with --runs RUN1,RUN2,...")
+    if not runs and not specs:
+        raise CliError("give the trained runs with --runs RUN1,RUN2,... and/or outside models with "
+                       "--model MODULE:FACTORY")
     if not sweeps:
         raise CliError("give a sweep folder with --sweep DIR (make one with `stise sweep`)")
     if not s["out"]:
@@ -289,20 +302,20 @@ def _robustness_inputs(s: dict) -> tuple[list[Path], list[Path], list[str], str 
     for sweep in sweeps:
         if not (sweep / "sweep.json").is_file():
             raise CliError(f"--sweep: {sweep} is not a sweep (no sweep.json); make one with `stise sweep`")
-    names = _model_names(runs)
+    names = unique_names([run.resolve().name or "run" for run in runs] + [spec_name(spec) for spec in specs])
     reference = s["reference"]
     if reference is not None:
         by_path = {str(r.resolve()): n for r, n in zip(runs, names)}
         reference = by_path.get(str(Path(reference).resolve()), reference)
         if reference not in names:
-            raise CliError(f"--reference {s['reference']} is none of the runs ({', '.join(names)})")
+            raise CliError(f"--reference {s['reference']} is none of the runs or models ({', '.join(names)})")
     for key in ("probe_frames", "folds", "batch_size"):
         if int(s[key]) < (2 if key != "batch_size" else 1):
             raise CliError(f"--{key.replace('_', '-')} is {s[key]}; use a larger number")
-    return runs, sweeps, names, reference
+    return runs, specs, sweeps, names, reference
 
 
-def _representation(name: str, result: dict, codes: dict, model, s: dict, out: Path) -> dict:
+def _representation(name: str, result: dict, codes: dict, state_names: list[str], s: dict, out: Path) -> dict:
     """One model's entry of ``representation``: its UMAP of the nominal codes (files in ``out``), or why none."""
     from eval.representation import codes_from_frames, embed_codes, plot_representation
     from eval.robustness import safe_name
@@ -311,11 +324,11 @@ def _representation(name: str, result: dict, codes: dict, model, s: dict, out: P
         return {"note": "skipped (--no-umap)"}
     if name not in codes:
         info = result["models"][name]
-        return {"note": (f"variant {info['variant']!r} has no e1/e2" if not info["has_codes"]
+        return {"note": (f"model {name!r} (variant {info['variant']!r}) has no e1/e2" if not info["has_codes"]
                          else "the first sweep has no nominal level")}
     stem = f"umap_{safe_name(name)}"
     try:
-        rep = embed_codes(codes_from_frames(codes[name], model.state_names, unit=s["umap_unit"], seed=int(s["seed"])),
+        rep = embed_codes(codes_from_frames(codes[name], state_names, unit=s["umap_unit"], seed=int(s["seed"])),
                           random_state=int(s["seed"]))
     except ValueError as err:
         return {"note": str(err)}

@@ -1,4 +1,12 @@
-"""``stise evaluate``: train and score models under a protocol (Tables III/IV)."""
+"""``stise evaluate``: train and score models under a protocol (Tables III/IV).
+
+``--models`` picks this project's variants (``--models ''``: none); ``--model MODULE:FACTORY``
+(repeatable, or comma-separated) adds outside models: MODULE is a ``.py`` file or an importable
+module, and ``FACTORY(train_trials)`` is called once per split with that split's training trials
+(a list of :class:`stisenet.trial.Trial`) and returns a :class:`eval.predictor.Predictor`, scored
+on the split's test trials like the trained runs (docs/predictors.md). A bad factory, or a
+predictor's unusable output, stops the verb before the first run trains.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +28,9 @@ def add_evaluate(sub) -> None:
                    help="; ".join(f"{name}: {what}" for name, what in PROTOCOLS.items()))
     p.add_argument("--models", default=",".join(VARIANTS),
                    help=f"comma-separated variants: {describe()} (default all of them)")
+    p.add_argument("--model", action="append", default=[],
+                   help="an outside model as MODULE:FACTORY (a .py file or importable module); "
+                        "FACTORY(train_trials) returns a Predictor (docs/predictors.md); repeatable")
     p.add_argument("--settings", default="non-causal,causal", help="causal and/or non-causal")
     p.add_argument("--k", type=int, default=5, help="folds for --protocol kfold")
     p.add_argument("--factor", help="nuisance key for held_out_nuisance, e.g. light.intensity")
@@ -43,6 +54,7 @@ def _any_run_checkpoint(out: Path) -> bool:
 @guard_output(keep=_any_run_checkpoint)  # bad data: no half-made output folder
 def _evaluate(args) -> int:
     from eval.evaluate import evaluate
+    from eval.predictor import check_signature, load_factory, spec_name, unique_names
     from eval.protocols import make_splits
     from stisenet.data import open_dataset
     from stisenet.plan import default_modalities
@@ -51,8 +63,17 @@ def _evaluate(args) -> int:
 
     models = [m for m in args.models.split(",") if m]
     unknown = [m for m in models if m not in VARIANTS]
-    if unknown or not models:
-        raise CliError(f"--models {args.models!r}: use a comma-separated subset of {','.join(VARIANTS)}")
+    specs = [spec for item in args.model for spec in parse_list(item, str)]
+    if unknown or not (models or specs):
+        raise CliError(f"--models {args.models!r}: use a comma-separated subset of {','.join(VARIANTS)}"
+                       + ("" if unknown else " (or give --model MODULE:FACTORY)"))
+    names = unique_names([spec_name(spec) for spec in specs])
+    taken = sorted(set(names) & set(models))
+    if taken:
+        raise CliError(f"--model: {', '.join(taken)} is also a variant's name; rename the file or module")
+    factories = {n: load_factory(spec) for n, spec in zip(names, specs)}
+    for spec, factory in zip(specs, factories.values()):
+        check_signature(factory, f"--model {spec!r}", [])  # before the data is read
     trials = list(open_dataset(args.data))
     if not trials:
         raise CliError(f"{args.data} holds no trials")
@@ -69,7 +90,9 @@ def _evaluate(args) -> int:
     base = TrainConfig.from_dict(d)
     out = Path(args.out)
     result = evaluate(trials, splits, base, out, models=models, settings=settings, max_steps=args.max_steps,
-                      device=args.device, progress=not args.no_progress, protocol=args.protocol)
+                      device=args.device, progress=not args.no_progress, protocol=args.protocol,
+                      predictors=factories)
     write_resolved(out, "evaluate", {k: v for k, v in vars(args).items() if k != "func"} | {"train": base.to_dict()})
     print((out / "results.md").read_text())
     return 0 if result else 1
+
