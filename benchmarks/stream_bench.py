@@ -35,7 +35,7 @@ def _inputs(model, n: int, generator: torch.Generator) -> dict[str, torch.Tensor
     cfg = model.config
     inputs = {}
     if "vis" in cfg.modalities:
-        inputs["vis_features"] = torch.rand(1, n, model.extractors["vis"].trunk.out_channels, generator=generator)
+        inputs["vis_features"] = torch.rand(1, n, model.extractors["vis"].n_features, generator=generator)
     if "kin" in cfg.modalities:
         inputs["kin"] = torch.randn(1, n, cfg.kin_dim, generator=generator)
     if "evt" in cfg.modalities:

@@ -77,19 +77,57 @@ SETTINGS = {"non-causal": False, "causal": True}
 STREAM_TABLE = "causal (stream)"
 
 
+def parse_model(name: str) -> tuple[str, tuple[str, ...] | None]:
+    """A table row's model: a variant, optionally with its own inputs after a colon.
+
+    ``"na"`` reads the base config's modalities; ``"na:vis"`` only the images, ``"na:kin+evt"``
+    kinematics and events (modalities joined by ``+``). Raises a one-line ``ValueError`` for an
+    unknown variant or modality.
+
+    Examples
+    --------
+    >>> parse_model("na"), parse_model("na:vis"), parse_model("stisenet:kin+vis")
+    (('na', None), ('na', ('vis',)), ('stisenet', ('vis', 'kin')))
+    """
+    from stisenet.config import MODALITIES
+
+    variant, _, inputs = name.partition(":")
+    if variant not in MODELS:
+        raise ValueError(f"unknown model {name!r}: use a variant ({', '.join(MODELS)}), optionally with its inputs "
+                         "after a colon (na:vis, na:kin+evt)")
+    if not inputs:
+        return variant, None
+    own = inputs.split("+")
+    if not set(own) <= set(MODALITIES) or len(set(own)) != len(own):
+        raise ValueError(f"model {name!r}: inputs {inputs!r}; join distinct modalities of {', '.join(MODALITIES)} "
+                         "with '+'")
+    return variant, tuple(m for m in MODALITIES if m in own)
+
+
+def run_name(model: str, setting: str) -> str:
+    """A run's folder name under ``runs/<split>/``: ``"na-causal"``, ``"na-vis-causal"`` ..."""
+    return f"{model.replace(':', '-').replace('+', '-')}-{setting}"
+
+
 def model_config(base, model: str, causal: bool, has_events: bool):
     """The TrainConfig of one table row: the base config with the row's variant, setting and inputs.
 
-    The kinematics-only baselines drop the visual options (U-Net initialisation, frozen trunk);
-    the non-causal rows drop stream inference and ``chunk_length``, which need a causal model.
+    ``model`` is a variant, or a variant with its own inputs (:func:`parse_model`). The
+    kinematics-only baselines drop the visual options (U-Net initialisation, frozen trunk), as does
+    a row without images; the non-causal rows drop stream inference and ``chunk_length``, which
+    need a causal model.
     """
     m = base.model
-    modalities = ("kin",) if model in BASELINES else tuple(x for x in m.modalities
-                                                                  if x != "evt" or has_events)
+    variant, own = parse_model(model)
+    if own is not None and "evt" in own and not has_events:
+        raise ValueError(f"model {model!r} reads events, which the trials lack; drop '+evt'")
+    modalities = (("kin",) if variant in BASELINES else own if own is not None
+                  else tuple(x for x in m.modalities if x != "evt" or has_events))
     visual = {} if "vis" in modalities else {"unet_init": None, "freeze_vis_trunk": False}
     causal_only = {} if causal else {"chunk_length": None}
     inference = m.inference if causal else "window"
-    model_cfg = replace(m, variant=model, causal=causal, modalities=modalities, inference=inference)
+    vis_only = {} if "vis" in modalities else {"mask_channel": "input"}
+    model_cfg = replace(m, variant=variant, causal=causal, modalities=modalities, inference=inference, **vis_only)
     return replace(base, model=model_cfg, **visual, **causal_only)
 
 
@@ -145,9 +183,8 @@ def _outside_predictor(factory, train_trials, name: str):
 
 
 def _check_arguments(models, settings, predictors: dict, budget_unit: str, val_fraction: float, base_config) -> None:
-    unknown = [m for m in models if m not in MODELS]
-    if unknown:
-        raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
+    for m in models:
+        parse_model(m)
     bad = [s for s in settings if s not in SETTINGS]
     if bad:
         raise ValueError(f"unknown setting(s) {bad}; use causal and/or non-causal")
@@ -220,7 +257,7 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
             scores.setdefault((setting, name), []).append(score_predictor(predictor, sets[2], name))
         for setting in settings:
             for model in models:
-                run_dir = out / "runs" / split.name.replace("/", "-").replace("=", "-") / f"{model}-{setting}"
+                run_dir = out / "runs" / split.name.replace("/", "-").replace("=", "-") / run_name(model, setting)
                 cfg = model_config(base_config, model, SETTINGS[setting], has_events)
                 label = f"split {split.name}: {model}, {setting}"
                 for mode, result in _run(cfg, sets, run_dir, max_steps, device, progress, label).items():

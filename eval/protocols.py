@@ -11,6 +11,8 @@ appear in the order of the input trials on both sides of a split.
 * :func:`jigsaws_split_files` — the LOUO or LOSO splits as the JIGSAWS release lists them in its
   ``Experimental_setup`` folder (:func:`stisenet.jigsaws.read_split_folder`).
 * :func:`k_fold` — k folds over trials, shuffled from an explicit seed.
+* :func:`dataset_split` — the generated dataset's own split (``meta["split"]``): train on its
+  train and val episodes, test on its test episodes.
 * :func:`held_out_technique` — one split per technique (``meta["technique"]``).
 * :func:`held_out_nuisance` — train where a nuisance value lies in a closed
   range, test outside it (or the other way round).
@@ -51,6 +53,7 @@ __all__ = [
     "PROTOCOLS",
     "SPLIT_FILES",
     "Split",
+    "dataset_split",
     "held_out_nuisance",
     "held_out_technique",
     "jigsaws_split_files",
@@ -224,6 +227,46 @@ def jigsaws_split_files(trials: Sequence[Trial], protocol: str, *, required: boo
         return None
     source = f"split files in {folder}"
     return [Split(name, train, test, source) for name, train, test in read_split_folder(folder, ids)]
+
+
+def dataset_split(trials: Sequence[Trial]) -> list[Split]:
+    """The dataset's own split: train on its ``train`` and ``val`` episodes, test on its ``test`` ones.
+
+    A generated dataset assigns every episode a split (its spec's ``splits``, e.g. the demo's
+    held-out ``surgeon_e``); this protocol keeps it, so one model per setting is trained.
+
+    Parameters
+    ----------
+    trials : sequence of Trial
+        Trials whose ``meta["split"]`` is ``"train"``, ``"val"`` or ``"test"``.
+
+    Returns
+    -------
+    list of Split
+        One split named ``"split=test"``.
+
+    Raises
+    ------
+    ValueError
+        If a trial has no split, or either side is empty.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace as T
+    >>> trials = [T(id="a", meta={"split": "train"}), T(id="b", meta={"split": "val"}), T(id="c", meta={"split": "test"})]
+    >>> dataset_split(trials)
+    [Split(name='split=test', train_ids=('a', 'b'), test_ids=('c',))]
+    """
+    missing = [t.id for t in trials if t.meta.get("split") not in ("train", "val", "test")]
+    if missing:
+        raise ValueError(f"trial(s) {missing[:3]} have no train/val/test split; the 'dataset' protocol needs a "
+                         "generated dataset (use louo, kfold ... for other trials)")
+    train = [t.id for t in trials if t.meta["split"] in ("train", "val")]
+    test = [t.id for t in trials if t.meta["split"] == "test"]
+    if not train or not test:
+        raise ValueError(f"the dataset's split has {len(train)} train/val and {len(test)} test trials; the 'dataset' "
+                         "protocol needs both (set the spec's splits.test)")
+    return [Split("split=test", train, test)]
 
 
 def held_out_technique(trials: Sequence[Trial]) -> list[Split]:
@@ -414,6 +457,7 @@ PROTOCOLS: dict[str, str] = {
     "loso": "leave one supertrial out (the i-th trial of every user); JIGSAWS: the SuperTrialOut split "
             "files where found",
     "kfold": "k folds over the trials (k, seed)",
+    "dataset": "the dataset's own split: train on its train and val episodes, test on its test episodes",
     "held_out_technique": "one split per technique",
     "held_out_nuisance": "test inside a nuisance range, train outside it (factor, test_range)",
 }
@@ -457,6 +501,8 @@ def make_splits(trials: Sequence[Trial], protocol: str, *, k: int = 5, seed: int
         return k_fold(trials, k, seed)
     if protocol == "held_out_technique":
         return held_out_technique(trials)
+    if protocol == "dataset":
+        return dataset_split(trials)
     if protocol == "held_out_nuisance":
         if factor is None or test_range is None:
             raise ValueError("held_out_nuisance needs a factor key and a test range [low, high]")

@@ -27,13 +27,16 @@
 3. **Robustness**: every ``robustness.json`` (:func:`eval.robustness.evaluate_robustness`): the
    summary per model, per factor the scores by level, CE, drift and probe tables, and the
    accuracy and drift figures (redrawn from the JSON).
-4. **Technique clusters**: every ``clusters.json`` (``stise cluster``): chosen k, ARI, the per-k
+4. **Train clean, test shifted**: every ``shift.json`` (:mod:`eval.shift`, ``stise shift``): per
+   training regime, the summary per model (clean and perturbed accuracy, mCE, relative mCE) and
+   every factor's CE and relative CE; the accuracy-against-severity curves are its ``curves.json``.
+5. **Technique clusters**: every ``clusters.json`` (``stise cluster``): chosen k, ARI, the per-k
    inertia and silhouette, cluster sizes (against ground-truth technique when known), and
    ``fig4.png`` beside it (redrawn from the JSON when the PNG is missing).
-5. **Representation**: every ``umap*.json`` of :func:`eval.representation.analyze_representation`
+6. **Representation**: every ``umap*.json`` of :func:`eval.representation.analyze_representation`
    (``stise robustness`` writes one per run with codes): silhouettes and the UMAP figure
    (the PNG beside it, or redrawn from the stored points).
-6. **Curves**: every ``curves.json``, as experiments write them (a data-efficiency curve, accuracy
+7. **Curves**: every ``curves.json``, as experiments write them (a data-efficiency curve, accuracy
    against severity ...)::
 
        {"curves": [{"title", "x_label", "y_label", "x_log": bool,
@@ -691,10 +694,50 @@ def _section_curves(root: Path) -> str:
     return "\n".join(parts)
 
 
+def _section_shift(root: Path) -> str:
+    files = find_files(root, lambda f: f == "shift.json")
+    if not files:
+        return _note("No <code>shift.json</code>. Run <code>stise shift --preset invariance --out OUT</code> "
+                     "(train clean, test shifted).")
+    parts = []
+    for path in files:
+        data, error = _read_json(path)
+        parts.append(f"<h3>{_e(_rel(path, root))}</h3>")
+        if error or not isinstance(data, dict) or not {"summary", "per_factor", "regimes"} <= set(data):
+            parts.append(_note(error or "not a shift result (no summary/per_factor/regimes)"))
+            continue
+        parts.append(f"<p>Reference for CE: <code>{_e(data.get('reference'))}</code>; seeds {_e(data.get('seeds'))}; "
+                     f"{_e(data.get('averaging', ''))}. Accuracy against severity per factor: the curves of "
+                     "<code>curves.json</code> beside it (section Curves).</p>")
+        for regime in data["regimes"]:
+            rows = [[s["model"], _pm_cell(s, "clean"), _pm_cell(s, "perturbed"), _pm_cell(s, "mce", 2),
+                     _pm_cell(s, "relative_mce", 2), s.get("relative_mce_factors")]
+                    for s in data["summary"] if s["regime"] == regime]
+            parts.append(f"<h4>Trained on {_e(regime)} data</h4>")
+            parts.append(_table(["model", "clean accuracy", "perturbed accuracy", "mCE", "relative mCE",
+                                 "factors in relative mCE"], rows))
+            models = list(dict.fromkeys(p["model"] for p in data["per_factor"] if p["regime"] == regime))
+            by = {(p["factor"], p["model"]): p for p in data["per_factor"] if p["regime"] == regime}
+            factors = list(dict.fromkeys(f for f, _ in by))
+            parts.append(_table(["factor", *(f"CE / rel. CE {m}" for m in models)],
+                                [[f, *(f"{_pm_cell(by[(f, m)], 'ce', 2)} / {_pm_cell(by[(f, m)], 'relative_ce', 2)}"
+                                       for m in models)] for f in factors]))
+    return "\n".join(parts)
+
+
+def _pm_cell(row: dict, key: str, digits: int = 1) -> str:
+    """``row[key] ± row[key_std]`` for a table cell; ``—`` when None."""
+    value, std = row.get(key), row.get(f"{key}_std")
+    if value is None:
+        return "—"
+    return f"{value:.{digits}f}" + (f" ± {std:.{digits}f}" if std else "")
+
+
 SECTIONS: tuple[tuple[str, str, Callable[[Path], str]], ...] = (
     ("training", "Training curves", _section_training),
     ("results", "Evaluation (Tables III / IV)", _section_results),
     ("robustness", "Robustness to nuisance factors", _section_robustness),
+    ("shift", "Train clean, test shifted", _section_shift),
     ("clusters", "Technique clusters (Fig. 4)", _section_clusters),
     ("representation", "Representation: UMAP of e1 and e2", _section_representation),
     ("curves", "Curves (experiments)", _section_curves),

@@ -41,7 +41,8 @@ def _level_spec(spec: DatasetSpec, factor: str | None, value) -> DatasetSpec:
 
 def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, levels: list | None = None,
               severities: list[int] | None = None, all_factors: bool = False, severity: int | None = None,
-              nominal: bool = True, workers: int = 1, executor: str = "local", progress: bool = True) -> Path:
+              factors: list[str] | None = None, nominal: bool = True, workers: int = 1, executor: str = "local",
+              progress: bool = True) -> Path:
     """Generate a sweep; see the module docstring. Every level is validated before anything is written.
 
     Parameters
@@ -49,7 +50,10 @@ def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, 
     factor : str
         The factor to sweep (e.g. ``"light.intensity"``), with `levels` (values) or `severities` (1..5).
     all_factors : bool
-        Sweep every factor at one `severity` instead (one dataset per factor).
+        Sweep every factor instead, at one `severity` or at each of `severities` (one dataset per
+        factor and severity, folder ``<factor>=s<severity>``).
+    factors : list of str, optional
+        Like `all_factors`, for these factors only.
     nominal : bool
         Also generate the clean baseline (every swept factor at its nominal value).
     """
@@ -57,13 +61,23 @@ def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, 
 
     out = Path(out)
     entries: list[tuple[str, str | None, object]] = []  # (folder, factor, value)
-    if all_factors:
-        if factor is not None or levels or severities:
-            raise SpecError("--all-factors takes --severity only, not --factor/--levels/--severities")
-        if severity is None or not 1 <= severity <= 5:
-            raise SpecError("--all-factors needs --severity between 1 and 5")
-        for name in nz.FACTORS:
-            entries.append((f"{name}=s{severity}", name, {"severity": severity}))
+    if all_factors or factors is not None:
+        if factor is not None or levels:
+            raise SpecError("--all-factors takes --severity or --severities, not --factor/--levels")
+        names = list(nz.FACTORS) if all_factors else list(factors)
+        unknown = [n for n in names if n not in nz.FACTORS]
+        if unknown or not names:
+            raise SpecError(f"unknown factor(s) {unknown}; factors: {', '.join(nz.FACTORS)}" if unknown
+                            else "no factor to sweep; name at least one")
+        if severity is not None and severities:
+            raise SpecError("give --severity S or --severities 1,3,5, not both")
+        chosen = list(severities) if severities else [severity] if severity is not None else []
+        if not chosen:
+            raise SpecError("--all-factors needs --severity S or --severities 1,3,5 (1..5)")
+        bad = [s for s in chosen if not (isinstance(s, int) and 1 <= s <= 5)]
+        if bad:
+            raise SpecError(f"severity {bad[0]} out of range: severities are 1..5")
+        entries += [(f"{name}=s{s}", name, {"severity": s}) for name in names for s in chosen]
     else:
         if factor is None:
             raise SpecError("give --factor NAME with --levels or --severities, or --all-factors --severity S")
@@ -89,7 +103,7 @@ def run_sweep(spec: DatasetSpec, out: str | Path, *, factor: str | None = None, 
     check_executor(workers, executor)
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
-        "factor": "*" if all_factors else factor,
+        "factor": "*" if all_factors else list(factors) if factors is not None else factor,
         "levels": [{"name": name, "value": value, "dataset": folder} for folder, name, value, _ in specs],
         "base_spec": spec.to_dict(),
     }

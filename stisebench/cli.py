@@ -16,6 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
 
 from generators.fileio import DataError  # noqa: E402
+from generators.presets import PRESETS  # noqa: E402
 from stisebench import __version__  # noqa: E402
 from stisebench.common import CliError, load_config, parse_list, write_resolved  # noqa: E402
 
@@ -27,7 +28,7 @@ def _add_generate(sub) -> None:
                        description="Generate a dataset from a spec (JSON) and/or a preset. Rerunning the same "
                                    "command finishes an interrupted run; finished episodes are skipped.")
     p.add_argument("--config", help="dataset spec (JSON); merged over --preset")
-    p.add_argument("--preset", choices=["tiny", "demo", "default"], help="start from a shipped spec")
+    p.add_argument("--preset", choices=list(PRESETS), help="start from a shipped spec")
     p.add_argument("--out", required=True, help="dataset folder to create or finish")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local")
@@ -49,7 +50,7 @@ def _generate(args) -> int:
     if args.per_combination is not None:
         overrides["trials"] = {"per_combination": args.per_combination}
     if args.config is None and args.preset is None:
-        raise CliError("give a spec with --config FILE or --preset tiny|demo|default")
+        raise CliError("give a spec with --config FILE or --preset " + "|".join(PRESETS))
     spec = load_spec(args.config, args.preset, overrides)
     out = write_dataset(spec, args.out, workers=args.workers, executor=args.executor,
                         ray_address=args.ray_address, progress=not args.no_progress)
@@ -103,12 +104,13 @@ def _add_sweep(sub) -> None:
                        description="One dataset per level of a factor (same episodes, same trajectories; every "
                                    "other nuisance value bit-identical), plus a nominal baseline, and sweep.json.")
     p.add_argument("--config", help="dataset spec (JSON); merged over --preset")
-    p.add_argument("--preset", choices=["tiny", "demo", "default"])
+    p.add_argument("--preset", choices=list(PRESETS))
     p.add_argument("--out", required=True)
     p.add_argument("--factor", help="factor to sweep, e.g. light.intensity")
     p.add_argument("--levels", help="comma-separated factor values")
     p.add_argument("--severities", help="comma-separated severities 1..5")
-    p.add_argument("--all-factors", action="store_true", help="every factor at --severity")
+    p.add_argument("--all-factors", action="store_true", help="every factor at --severity S or at each of "
+                   "--severities 1,3,5")
     p.add_argument("--severity", type=int)
     p.add_argument("--no-nominal", action="store_true", help="skip the nominal baseline dataset")
     p.add_argument("--workers", type=int, default=1)
@@ -122,7 +124,7 @@ def _sweep(args) -> int:
     from generators.sweep import run_sweep
 
     if args.config is None and args.preset is None:
-        raise CliError("give a spec with --config FILE or --preset tiny|demo|default")
+        raise CliError("give a spec with --config FILE or --preset " + "|".join(PRESETS))
     spec = load_spec(args.config, args.preset)
     out = run_sweep(spec, args.out, factor=args.factor, levels=parse_list(args.levels),
                     severities=parse_list(args.severities, int), all_factors=args.all_factors,
@@ -228,11 +230,12 @@ def _verbs():
     from stisebench.verbs_eval import add_cluster, add_report, add_robustness
     from stisebench.verbs_evaluate import add_evaluate
     from stisebench.verbs_finetune import add_finetune
+    from stisebench.verbs_shift import add_shift
     from stisebench.verbs_train import add_train
 
     # the pipeline's order (docs/cli.md), then the extra preview
     return (_add_generate, _add_sweep, _add_view, _add_export, add_cluster, add_train, add_finetune,
-            add_evaluate, add_robustness, add_report, add_demo, _add_preview)
+            add_evaluate, add_robustness, add_shift, add_report, add_demo, _add_preview)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,8 +1,9 @@
 """``stise demo``: the main job end to end on small defaults.
 
-generate (demo preset) -> cluster -> pre-train the U-Net and train StiseNet and NA (the same number
-of predictor updates each) -> sweeps of three nuisance factors over the held-out surgeon's episodes
--> robustness -> report. Every step is a
+generate (demo preset) -> cluster -> pre-train the U-Net and train StiseNet, NA and a vision-only
+NA (the same number of predictor updates each; the U-Net predicts their mask channel) -> sweeps of
+three nuisance factors over the held-out surgeon's episodes, at severities beyond the training
+data's random range -> robustness -> report. Every step is a
 ``stise`` verb (printed as it runs, so it can be rerun by hand); every step resumes, so an
 interrupted demo continues where it stopped when run again.
 """
@@ -15,7 +16,10 @@ from pathlib import Path
 
 from stisebench.common import CliError, write_resolved
 
-SWEEPS = (("light.intensity", "2,4"), ("camera.pose", "2,4"), ("image.noise", "2,4"))
+#: (factor, severities): levels 3 and 5 lie beyond each factor's random range, which the models train on.
+SWEEPS = (("light.intensity", "3,5"), ("camera.pose", "3,5"), ("image.noise", "3,5"))
+#: The visual runs' mask channel: predicted by the U-Net from the RGB, so image factors reach it.
+VISUAL_CONFIG = {"model": {"mask_channel": "unet"}}
 
 
 def add_demo(sub) -> None:
@@ -39,9 +43,10 @@ def run_demo(args) -> int:
 
     out = Path(args.out)
     data, clusters = out / "data", out / "clusters"
-    runs = {v: out / "runs" / v for v in ("stisenet", "na")}
-    sweep_spec = out / "sweep_spec.json"
+    runs = {v: out / "runs" / v for v in ("stisenet", "na", "na-vis")}
+    sweep_spec, visual = out / "sweep_spec.json", out / "visual.json"
     write_resolved(out, "demo", {k: v for k, v in vars(args).items() if k != "func"})
+    visual.write_text(json.dumps(VISUAL_CONFIG))
     sweep_spec.write_text(json.dumps({"trials": {"surgeons": ["surgeon_e"]},
                                       "splits": {"by": "random", "val": 0.0, "test": 0.0}}))
     steps = [
@@ -49,11 +54,15 @@ def run_demo(args) -> int:
         ["cluster", "--data", str(data), "--out", str(clusters)],
         ["train", "--data", str(data), "--variant", "stisenet", "--out", str(runs["stisenet"]),
          "--max-steps", str(args.max_steps), "--budget-unit", args.budget_unit,
-         "--pretrain-unet-steps", str(args.unet_steps), "--freeze-vis-trunk",
+         "--pretrain-unet-steps", str(args.unet_steps), "--freeze-vis-trunk", "--config", str(visual),
          "--clusters", str(clusters / "clusters.json"), "--device", args.device],
         ["train", "--data", str(data), "--variant", "na", "--out", str(runs["na"]),
          "--max-steps", str(args.max_steps), "--budget-unit", args.budget_unit,
-         "--unet", str(runs["stisenet"] / "unet.pt"), "--freeze-vis-trunk",
+         "--unet", str(runs["stisenet"] / "unet.pt"), "--freeze-vis-trunk", "--config", str(visual),
+         "--device", args.device],
+        ["train", "--data", str(data), "--variant", "na", "--modalities", "vis", "--out", str(runs["na-vis"]),
+         "--max-steps", str(args.max_steps), "--budget-unit", args.budget_unit,
+         "--unet", str(runs["stisenet"] / "unet.pt"), "--freeze-vis-trunk", "--config", str(visual),
          "--device", args.device],
     ]
     for factor, severities in SWEEPS:

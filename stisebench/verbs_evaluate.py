@@ -45,7 +45,8 @@ def add_evaluate(sub) -> None:
     p.add_argument("--protocol", required=True, choices=list(PROTOCOLS),
                    help="; ".join(f"{name}: {what}" for name, what in PROTOCOLS.items()))
     p.add_argument("--models", default=",".join(VARIANTS),
-                   help=f"comma-separated variants: {describe()} (default all of them)")
+                   help=f"comma-separated variants: {describe()} (default all of them); a variant may name its own "
+                        "inputs after a colon: na:vis, na:kin+evt")
     p.add_argument("--model", action="append", default=[],
                    help="an outside model as MODULE:FACTORY (a .py file or importable module); "
                         "FACTORY(train_trials) returns a Predictor (docs/predictors.md); repeatable")
@@ -84,20 +85,24 @@ def _any_run_checkpoint(out: Path) -> bool:
 
 @guard_output(keep=_any_run_checkpoint)  # bad data: no half-made output folder
 def _evaluate(args) -> int:
-    from eval.evaluate import evaluate
+    from eval.evaluate import evaluate, parse_model
     from eval.predictor import check_signature, load_factory, spec_name, unique_names
     from eval.protocols import make_splits
     from stisenet.data import open_dataset
-    from stisenet.plan import default_modalities
+    from stisenet.plan import dataset_image_side, default_image_size, default_modalities
     from stisenet.train import TrainConfig
     from stisenet.variants import VARIANTS
 
     models = [m for m in args.models.split(",") if m]
-    unknown = [m for m in models if m not in VARIANTS]
     specs = [spec for item in args.model for spec in parse_list(item, str)]
-    if unknown or not (models or specs):
-        raise CliError(f"--models {args.models!r}: use a comma-separated subset of {','.join(VARIANTS)}"
-                       + ("" if unknown else " (or give --model MODULE:FACTORY)"))
+    try:
+        for m in models:
+            parse_model(m)
+    except ValueError as e:
+        raise CliError(f"--models: {e}") from None
+    if not (models or specs):
+        raise CliError(f"--models {args.models!r}: use a comma-separated subset of {','.join(VARIANTS)} "
+                       "(or give --model MODULE:FACTORY)")
     names = unique_names([spec_name(spec) for spec in specs])
     taken = sorted(set(names) & set(models))
     if taken:
@@ -130,6 +135,10 @@ def _evaluate(args) -> int:
         raise CliError(f"--max-steps is {args.max_steps}; use an integer >= 0")
     if args.modalities or "modalities" not in d.get("model", {}):
         d.setdefault("model", {})["modalities"] = args.modalities or ",".join(default_modalities(trials))
+    reads_images = "vis" in str(d["model"]["modalities"]) or any(
+        "vis" in m.partition(":")[2] for m in models)
+    if reads_images and "image_size" not in d["model"] and not args.data.startswith("jigsaws:"):
+        d["model"]["image_size"] = default_image_size(d["model"], dataset_image_side(args.data))  # as stise train
     base = TrainConfig.from_dict(d | {"budget_unit": args.budget_unit})
     if base.patience > 0 and args.val_fraction == 0:
         raise CliError(f"--patience {base.patience} (early stopping) needs validation trials; give --val-fraction")

@@ -26,6 +26,10 @@ KIN_SOURCES: tuple[str, ...] = ("psm", "all")
 KIN_CENTERS: tuple[str, ...] = ("none", "causal")
 #: How a trained model reads a whole trial: windows of t_obs frames, or one causal stream.
 INFERENCE_MODES = ("window", "stream")
+#: Where the visual input's mask channel comes from (``in_channels=4``): the input's channel 3 (a
+#: simulated dataset's true masks), or a frozen segmentation U-Net inside the model that predicts it
+#: from the RGB at training and at test time, so image nuisances reach the mask as they would on video.
+MASK_CHANNELS = ("input", "unet")
 
 
 @dataclass
@@ -56,6 +60,9 @@ class StiseNetConfig:
     n_evt: int = 4
     vis_width: int = 16  # channels of the first U-Net-style level (ours; must match the UNet to init from)
     vis_depth: int = 4  # U-Net-style levels (ours)
+    mask_channel: str = "input"  # image channel 3: "input" (the data's masks) or "unet" (predicted from the RGB)
+    vis_grid: int = 4  # the deepest map is average-pooled to vis_grid x vis_grid cells (ours; 1 = a spatial mean)
+    vis_norm: bool = True  # layer-normalise the pooled per-frame features before the visual LSTM (ours)
     # encoder E, estimator M, discriminator D (sizes are ours)
     e1_dim: int = 64
     e2_dim: int = 64
@@ -81,17 +88,24 @@ class StiseNetConfig:
             _fail("modalities", f"is {self.modalities!r}", f"use a non-empty, duplicate-free subset of {MODALITIES}")
         self.modalities = tuple(m for m in MODALITIES if m in self.modalities)
         for name in ("t_obs", "image_size", "kin_dim", "evt_dim", "n_classes", "n_techniques", "n_vis",
-                     "n_kin", "n_evt", "vis_width", "vis_depth", "e1_dim", "e2_dim", "m_hidden",
+                     "n_kin", "n_evt", "vis_width", "vis_depth", "vis_grid", "e1_dim", "e2_dim", "m_hidden",
                      "d_hidden", "p1_steps", "p2_steps"):
             value = getattr(self, name)
             if not (_is_number(value) and isinstance(value, int) and value >= 1):
                 _fail(name, f"is {value!r}", "use a positive integer")
         if self.in_channels not in (3, 4):
             _fail("in_channels", f"is {self.in_channels!r}", "use 4 (RGB + mask) or 3 (RGB only)")
+        if self.mask_channel not in MASK_CHANNELS:
+            _fail("mask_channel", f"is {self.mask_channel!r}", f"use one of {MASK_CHANNELS}")
+        if self.mask_channel == "unet" and ("vis" not in self.modalities or self.in_channels != 4):
+            _fail("mask_channel", "is 'unet' without a mask channel to predict", "use it with 'vis' and in_channels 4, "
+                  "or mask_channel 'input'")
         if self.variant not in VARIANTS:
             _fail("variant", f"is {self.variant!r}", f"use one of {VARIANTS}")
         if self.variant in BASELINES and self.modalities != ("kin",):
             _fail("modalities", f"is {self.modalities!r} with the {self.variant} baseline", "use ('kin',)")
+        if not isinstance(self.vis_norm, bool):
+            _fail("vis_norm", f"is {self.vis_norm!r}", "use true or false")
         if not isinstance(self.causal, bool):
             _fail("causal", f"is {self.causal!r}", "use True (forward-only) or False (bidirectional)")
         if self.inference not in INFERENCE_MODES:
@@ -105,6 +119,10 @@ class StiseNetConfig:
             side = 2 ** (self.vis_depth - 1)
             _fail("image_size", f"({self.image_size}) is not divisible by 2**(vis_depth-1) = {side}",
                   "pick a multiple of it or a smaller vis_depth")
+        deepest = self.image_size // 2 ** (self.vis_depth - 1)
+        if self.vis_grid > deepest:
+            _fail("vis_grid", f"({self.vis_grid}) is larger than the deepest map's side ({deepest} = image_size / "
+                  f"2**(vis_depth-1))", f"use a vis_grid <= {deepest}")
         if not (_is_number(self.psi) and 0.0 <= self.psi < 1.0):
             _fail("psi", f"is {self.psi!r}", "use a dropout rate in [0, 1)")
         for name in ("fps", "alpha", "lr"):

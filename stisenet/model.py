@@ -3,7 +3,9 @@
 Per frame t, each modality has its own feature extractor (Sec. II-A):
 
 - vis: CNN-LSTM. A U-Net-encoder-style conv trunk reads the RGB + mask image, its deepest map is
-  averaged over space, an LSTM turns the sequence into h_vis (n_vis).
+  average-pooled to a ``vis_grid`` x ``vis_grid`` grid of cells (1: the spatial mean), an LSTM turns
+  the sequence into h_vis (n_vis). The grid keeps where the instruments and the needle are, which a
+  spatial mean discards (docs/format.md, "StiseNet defaults").
 - kin: an LSTM encoder with input attention (Eq. 1-2, after DA-RNN): a softmax weight per
   kinematic column, computed from the previous LSTM state (h, c) and each column's last t_obs
   values, scales x_t before the LSTM step. h_kin has n_kin values. Inputs are expected
@@ -146,16 +148,27 @@ class VisualEncoder(nn.Module):
         LSTM width n_vis (per direction).
     bidirectional : bool
         Bidirectional LSTM (non-causal model).
+    grid : int
+        The deepest map is average-pooled to ``grid`` x ``grid`` cells (1: its spatial mean).
+    norm : bool
+        Layer-normalise each frame's features before the LSTM (they are raw ReLU activations,
+        thousands of them with a grid).
     """
 
-    def __init__(self, in_channels: int, width: int, depth: int, hidden: int, bidirectional: bool):
+    def __init__(self, in_channels: int, width: int, depth: int, hidden: int, bidirectional: bool, grid: int = 1,
+                 norm: bool = False):
         super().__init__()
         self.trunk = UNetEncoder(in_channels, width, depth)
-        self.lstm = nn.LSTM(self.trunk.out_channels, hidden, batch_first=True, bidirectional=bidirectional)
+        self.grid = grid
+        self.n_features = self.trunk.out_channels * grid * grid
+        self.norm = nn.LayerNorm(self.n_features) if norm else nn.Identity()
+        self.lstm = nn.LSTM(self.n_features, hidden, batch_first=True, bidirectional=bidirectional)
 
     def frame_features(self, images: torch.Tensor) -> torch.Tensor:
-        """The trunk's per-frame output: (N, C, S, S) images -> (N, C') spatial means of its deepest map."""
-        return self.trunk(images)[-1].mean(dim=(2, 3))  # (N, C', S', S') -> (N, C')
+        """The trunk's per-frame output: (N, C, S, S) images -> (N, C' * grid**2), its deepest map
+        average-pooled to grid x grid cells, channel-major."""
+        deepest = self.trunk(images)[-1]  # (N, C', S', S')
+        return nn.functional.adaptive_avg_pool2d(deepest, self.grid).flatten(1)  # (N, C', grid, grid) -> (N, F)
 
     def init_state(self, batch_size: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The LSTM's zero (h, c)."""
@@ -164,8 +177,13 @@ class VisualEncoder(nn.Module):
     def forward(self, x: torch.Tensor, state: tuple | None = None) -> tuple[torch.Tensor, tuple]:
         """(B, T, C, S, S) images after ``state`` -> (B, T, hidden * directions), the LSTM's (h, c)."""
         B, T = x.shape[:2]
-        frames = self.frame_features(x.flatten(0, 1)).unflatten(0, (B, T))  # (B*T, C, S, S) -> (B, T, C')
-        return self.lstm(frames, state)  # (B, T, hidden * directions)
+        frames = self.frame_features(x.flatten(0, 1)).unflatten(0, (B, T))  # (B*T, C, S, S) -> (B, T, F)
+        return self.read(frames, state)
+
+    def read(self, frames: torch.Tensor, state: tuple | None = None) -> tuple[torch.Tensor, tuple]:
+        """(B, T, F) per-frame features (:meth:`frame_features`) after ``state`` -> (B, T, hidden * directions),
+        the LSTM's (h, c)."""
+        return self.lstm(self.norm(frames), state)  # (B, T, hidden * directions)
 
     @torch.no_grad()
     def init_from_unet(self, unet: UNet) -> None:
@@ -269,7 +287,8 @@ class StiseNet(StreamingMixin, nn.Module):
             unet.freeze()
         self.unet = unet
         builders = {
-            "vis": lambda: VisualEncoder(cfg.in_channels, cfg.vis_width, cfg.vis_depth, cfg.n_vis, bidirectional),
+            "vis": lambda: VisualEncoder(cfg.in_channels, cfg.vis_width, cfg.vis_depth, cfg.n_vis, bidirectional,
+                                         cfg.vis_grid, cfg.vis_norm),
             "kin": lambda: AttentionEncoder(cfg.kin_dim, cfg.n_kin, cfg.t_obs, bidirectional),
             "evt": lambda: AttentionEncoder(cfg.evt_dim, cfg.n_evt, cfg.t_obs, bidirectional),
         }

@@ -54,7 +54,7 @@ if TYPE_CHECKING:  # importing this module stays light (no torch): the CLI reads
     from stisenet.trial import Trial
 
 __all__ = ["DEFAULT_MAX_STEPS", "MAX_IMAGE_SIZE", "OPERATIONAL_KEYS", "PLAN_FILE", "PlanError", "TrainingPlan",
-           "TrainingResult", "default_modalities", "plan_training"]
+           "TrainingResult", "dataset_image_side", "default_image_size", "default_modalities", "plan_training"]
 
 DEFAULT_MAX_STEPS = 1000
 #: Largest default image side (the paper's size).
@@ -239,6 +239,9 @@ val_every, progress
                  "budget_unit": budget_unit, "patience": patience, "val_every": val_every}
     train_config, config_unet = _train_config(file_cfg, overrides, model, config_source)
     unet_info = config_unet or unet_info
+    if model.mask_channel == "unet" and train_config.unet_init is None and train_config.init_from is None:
+        raise PlanError("model.mask_channel 'unet' predicts the mask with a U-Net: give --unet PATH or "
+                        "--pretrain-unet-steps N")
     resolved = {
         "data": str(data), "source": source.kind, "train_split": source.train_split, "val_split": source.val_split,
         "trials": {"train": [t.id for t in source.train], "val": [t.id for t in source.val]},
@@ -371,9 +374,8 @@ def _open(uri: str, train_split: str, val_split: str | None, users: str | None) 
         raise
     except (ValueError, OSError, KeyError) as e:
         raise PlanError(f"--data {uri}: {_first_line(e)}") from None
-    image = ds.header.get("image") or {}
-    side = min(image.get("width", 0), image.get("height", 0)) or None
-    return _Source("dataset", train, val, train_split, val_split, all(t.has_mask for t in [*train, *val]), side)
+    return _Source("dataset", train, val, train_split, val_split, all(t.has_mask for t in [*train, *val]),
+                   dataset_image_side(uri))
 
 
 def _open_jigsaws(uri: str, val_split: str | None, users: str | None) -> _Source:
@@ -418,6 +420,22 @@ def _model_settings(model_cfg: dict, source: _Source, modalities, variant, causa
     return model_cfg
 
 
+def default_image_size(model_cfg: Mapping, image_side: int | None) -> int:
+    """The model image side a config without ``image_size`` gets: the data's frame side (the smaller
+    one; None: unknown) rounded down to a multiple of ``2**(vis_depth-1)``, at most :data:`MAX_IMAGE_SIZE`."""
+    side = 2 ** (max(int(model_cfg.get("vis_depth", StiseNetConfig.vis_depth)), 1) - 1)
+    native = image_side or MAX_IMAGE_SIZE
+    return max(side, min(native, MAX_IMAGE_SIZE) // side * side)
+
+
+def dataset_image_side(uri: str | Path) -> int | None:
+    """The smaller frame side of a dataset of ours (its header), None when it has no images."""
+    from stisenet.data import open_dataset
+
+    image = open_dataset(uri).header.get("image") or {}
+    return min(image.get("width", 0), image.get("height", 0)) or None
+
+
 def _model_config(model_cfg: dict, source: _Source, image_size: int | None) -> StiseNetConfig:
     """The StiseNetConfig, with the image size resolved (see the module notes)."""
     model_cfg = dict(model_cfg)
@@ -425,9 +443,7 @@ def _model_config(model_cfg: dict, source: _Source, image_size: int | None) -> S
         if image_size is not None:
             model_cfg["image_size"] = image_size
         elif "image_size" not in model_cfg:
-            side = 2 ** (max(int(model_cfg.get("vis_depth", StiseNetConfig.vis_depth)), 1) - 1)
-            native = source.image_side or MAX_IMAGE_SIZE
-            model_cfg["image_size"] = max(side, min(native, MAX_IMAGE_SIZE) // side * side)
+            model_cfg["image_size"] = default_image_size(model_cfg, source.image_side)
     elif image_size is not None:
         raise PlanError("--image-size sets the size of the images: it needs vis in --modalities")
     try:

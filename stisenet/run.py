@@ -31,7 +31,10 @@ A trial shorter than ``t_obs`` model frames is read as one window. Logits are ma
 the model's frame rate to the trial's own by :func:`stisenet.windows.model_frame_of` (the latest
 model frame at or before each frame), so a causal prediction at frame i depends on the trial's
 frames <= i only. The visual trunk runs once per model frame (its output is per-frame) and the
-windows (or the stream) read its features.
+windows (or the stream) read its features. Those features are kept, while the Trial object lives,
+per visual encoder (a digest of the trunk's and the U-Net's weights and the image settings): a
+run's labels and codes, or several runs that share a frozen trunk (as ``stise evaluate`` and
+``stise shift`` train them from one U-Net), read a trial's video once.
 
 Real time: :meth:`RunModel.step` takes one model frame of B streams (the run's inputs as above,
 without the T axis, e.g. ``{"kin": (B, K)}``) and the state after the frames before (None at
@@ -40,6 +43,8 @@ the start) and returns that frame's logits (B, C) and the new state.
 
 from __future__ import annotations
 
+import hashlib
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -228,10 +233,32 @@ class RunModel(nn.Module):
         seq = self.spec.encode(trial, images=False)
         inputs = {k: torch.from_numpy(seq[k]).to(device) for k in ("kin", "evt") if k in seq}
         if "vis" in self.spec.modalities:
-            features = compute_visual_features([trial], self.spec, self.model.frame_features,
-                                               batch_size=batch_size, device=device)
-            inputs["vis_features"] = features[trial.id].to(device)
+            inputs["vis_features"] = self._visual_features(trial, batch_size, device)
         return inputs, len(seq["state"])
+
+    def _visual_features(self, trial: Trial, batch_size: int, device: torch.device) -> torch.Tensor:
+        """The trial's per-frame visual features (n, F), from :data:`_FEATURES` when this encoder made them."""
+        key = (self._encoder_digest(), self.spec.fps, self.spec.image_size, self.spec.in_channels)
+        kept = _FEATURES.setdefault(trial, {})
+        if key not in kept:
+            kept[key] = compute_visual_features([trial], self.spec, self.model.frame_features,
+                                                batch_size=batch_size, device=device)[trial.id].cpu()
+        return kept[key].to(device)
+
+    def _encoder_digest(self) -> str:
+        """A digest of everything the per-frame visual features depend on: the trunk's and U-Net's
+        weights and the pooling grid (hashed on every call, so a changed weight gives a new key)."""
+        digest = hashlib.sha1(repr(self.model.config.vis_grid).encode())
+        modules = [self.model.extractors["vis"].trunk, self.model.unet]
+        for module in (m for m in modules if m is not None):
+            for name, tensor in module.state_dict().items():
+                digest.update(name.encode())
+                digest.update(tensor.detach().cpu().numpy().tobytes())
+        return digest.hexdigest()
+
+
+#: Trial -> {(encoder digest, fps, image size, channels): (n, F) CPU features}; an entry goes with its trial.
+_FEATURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
@@ -257,6 +284,9 @@ def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
     if not config_file.is_file():
         raise FileNotFoundError(f"{run_dir} is not a training run: it has no {CONFIG_FILE}")
     run_config = read_json(config_file, DataError, "run config")
+    saved = run_config["train"].setdefault("model", {})
+    saved.setdefault("vis_grid", 1)  # a run saved before these fields: the spatial mean, no norm
+    saved.setdefault("vis_norm", False)
     model = build_model(TrainConfig.from_dict(run_config["train"]).model)
     model.load_state_dict(load_checkpoint(checkpoint or run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT)["model"])
     run = RunModel(model, InputSpec.from_dict(run_config["inputs"]), run_config).to(device)

@@ -121,13 +121,13 @@ class VisualFeatureStiseNet(StiseNet):
     """StiseNet that can take its visual trunk's output precomputed, and freeze that trunk.
 
     ``batch["vis_features"]`` (B, T, F), the per-frame features of :meth:`frame_features`
-    (F = the trunk's deepest width), stands in for ``batch["vis"]``: the visual LSTM reads it
+    (F = the deepest map's channels times vis_grid squared), stands in for ``batch["vis"]``: the visual LSTM reads it
     directly, which is what the model computes from the images anyway. Parameters and
     ``state_dict`` keys are StiseNet's, and batches with images behave exactly as in StiseNet.
     """
 
-    def __init__(self, config: StiseNetConfig):
-        super().__init__(config)
+    def __init__(self, config: StiseNetConfig, unet: UNet | None = None):
+        super().__init__(config, unet)
         self.vis_trunk_frozen = False
 
     def freeze_visual_trunk(self) -> None:
@@ -144,7 +144,10 @@ class VisualFeatureStiseNet(StiseNet):
         return [p for p in params if id(p) not in frozen]
 
     def frame_features(self, images: torch.Tensor) -> torch.Tensor:
-        """The visual trunk's per-frame output: (N, C, S, S) images -> (N, F) spatial means of its deepest map."""
+        """The visual trunk's per-frame output: (N, C, S, S) images -> (N, F), its deepest map pooled to a
+        grid; with a U-Net (``mask_channel="unet"``) channel 3 is its predicted mask first."""
+        if self.unet is not None:
+            images = self._with_predicted_mask(images.unsqueeze(1)).squeeze(1)  # (N, 4, S, S)
         return self.extractors["vis"].frame_features(images)
 
     def _features(self, batch: dict[str, torch.Tensor], state: dict) -> tuple[torch.Tensor, dict]:
@@ -156,13 +159,13 @@ class VisualFeatureStiseNet(StiseNet):
         if missing:
             raise ValueError(f"batch lacks {missing}: this model reads {list(self.config.modalities)}")
         vis = batch["vis_features"].float()
-        width = self.extractors["vis"].trunk.out_channels
+        width = self.extractors["vis"].n_features
         if vis.ndim != 3 or vis.shape[2] != width:
             raise ValueError(f"batch['vis_features'] has shape {tuple(vis.shape)}, expected (B, T, {width})")
         parts, new = [], {}  # (B, T, n_<name> * directions) each
         for name, extractor in self.extractors.items():
             x = vis if name == "vis" else batch[name].float()
-            h, new[name] = (extractor.lstm if name == "vis" else extractor)(x, state.get(name))
+            h, new[name] = (extractor.read if name == "vis" else extractor)(x, state.get(name))
             parts.append(h)
         return torch.cat(parts, dim=-1), new  # (B, T, h_dim)
 
@@ -173,7 +176,10 @@ def build_model(config: StiseNetConfig) -> nn.Module:
     from stisenet.baselines import Baseline
     from stisenet.variants import BASELINES
 
-    return Baseline(config) if config.variant in BASELINES else VisualFeatureStiseNet(config)
+    if config.variant in BASELINES:
+        return Baseline(config)
+    unet = UNet(3, len(PAPER_CLASSES), config.vis_width, config.vis_depth) if config.mask_channel == "unet" else None
+    return VisualFeatureStiseNet(config, unet)
 
 
 def _readout(model: nn.Module) -> nn.Linear:
@@ -373,12 +379,17 @@ class _Trainer:
         self.config = cfg = self.resolved.config
         self.device = group.device
 
+        if cfg.model.mask_channel == "unet" and cfg.unet_init is None and cfg.init_from is None:
+            raise ValueError("TrainConfig.model.mask_channel is 'unet' without a U-Net; give unet_init (stise train "
+                             "--unet PATH or --pretrain-unet-steps N)")
         _seed_everything(cfg.seed)  # model initialisation: the same on every rank
         self.model = build_model(cfg.model).to(self.device)
         if cfg.unet_init is not None:
             unet = UNet(3, len(PAPER_CLASSES), cfg.model.vis_width, cfg.model.vis_depth)
             unet.load_state_dict(torch.load(cfg.unet_init, map_location="cpu", weights_only=True))
             self.model.extractors["vis"].init_from_unet(unet.to(self.device))
+            if self.model.unet is not None:  # mask_channel "unet": the same U-Net predicts the mask channel
+                self.model.unet.load_state_dict(unet.state_dict())
         if cfg.init_from is not None:
             _init_from_run(self.model, cfg)
         visual_features = None

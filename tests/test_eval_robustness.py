@@ -203,6 +203,11 @@ def test_report_gathers_every_part_into_one_self_contained_page(bench, robustnes
                   {"k": 3, "inertia": 0.5, "normalized_inertia": 0.5, "silhouette": 0.2, "ari": 0.5}]}))
     (clusters / "curves.json").write_text(json.dumps({"curves": [{"title": "t", "series": [
         {"name": "a", "x": [1, 2], "y": [3.0, 4.0]}]}]}))
+    (root / "eval" / "shift.json").write_text(json.dumps({
+        "regimes": ["nominal"], "reference": "na", "seeds": [0], "summary": [
+            {"regime": "nominal", "model": "na", "clean": 80.0, "perturbed": 60.0, "mce": 1.0, "relative_mce": 1.0,
+             "relative_mce_factors": 1}],
+        "per_factor": [{"regime": "nominal", "model": "na", "factor": "image.haze", "ce": 1.0, "relative_ce": 1.0}]}))
     out = tmp_path / "report.html"
     assert main(["report", str(root), "--out", str(out)]) == 0
     assert str(out) in capsys.readouterr().out
@@ -214,6 +219,7 @@ def test_report_gathers_every_part_into_one_self_contained_page(bench, robustnes
     assert "cluster \\ technique" in page and "Chosen k = <b>2</b>" in page
     assert "loss_m" in page and "loss_f1" in page  # the training terms of both runs
     assert "umap_vis.json" in page
+    assert "Trained on nominal data" in page and "image.haze" in page  # the shift section
     # embedded images, nothing external
     images = re.findall(r'<img [^>]*src="([^"]*)"', page)
     assert len(images) >= 6 and all(src.startswith("data:image/png;base64,") for src in images)
@@ -226,9 +232,9 @@ def test_report_notes_what_to_run_for_missing_parts(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["report", str(tmp_path / "empty")]) == 0
     page = (tmp_path / "empty" / "report.html").read_text()
-    assert page.count('class="note"') == 6
-    for command in ("stise train", "stise evaluate", "stise robustness", "stise cluster", "analyze_representation",
-                    "curves.json"):
+    assert page.count('class="note"') == 7
+    for command in ("stise train", "stise evaluate", "stise robustness", "stise shift", "stise cluster",
+                    "analyze_representation", "curves.json"):
         assert command in page, command
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "robustness.json").write_text("{not json")

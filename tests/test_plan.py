@@ -121,7 +121,7 @@ def test_metrics_and_protocols_registries():
     assert list(score_trials([[0, 0, 1]], [[0, 1, 1]])) == list(METRICS)
     assert METRICS["f1@50"]([0, 0, 1], [0, 0, 1]) == 100.0
     trials = [make_trial(f"{s}{i}", {"surgeon": s, "technique": tech, "nuisance": {"light": {"intensity": x}},
-                                     "repetition": 1 + i // 2})
+                                     "repetition": 1 + i // 2, "split": "test" if s == "D" else "train"})
               for i, (s, tech, x) in enumerate([("B", "a", 0.1), ("C", "b", 0.5), ("D", "a", 0.9), ("B", "b", 0.6)])]
     for protocol in PROTOCOLS:
         splits = make_splits(trials, protocol, k=2, factor="light.intensity", test_range=(0.4, 0.7))

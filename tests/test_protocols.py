@@ -239,3 +239,13 @@ def test_split_rejects_overlap_and_repeats():
 
 def test_doctests():
     assert doctest.testmod(protocols, raise_on_error=False).failed == 0
+
+
+def test_dataset_split_keeps_the_generated_split():
+    trials = [_trial("a", split="train"), _trial("b", split="val"), _trial("c", split="test"), _trial("d", split="train")]
+    (split,) = protocols.make_splits(trials, "dataset")
+    assert split.name == "split=test" and split.train_ids == ("a", "b", "d") and split.test_ids == ("c",)
+    with pytest.raises(ValueError, match="have no train/val/test split"):
+        protocols.dataset_split([_trial("a"), _trial("c", split="test")])
+    with pytest.raises(ValueError, match="0 test trials"):
+        protocols.dataset_split([_trial("a", split="train")])

@@ -215,7 +215,7 @@ def test_images_and_the_frozen_visual_feature_cache(tmp_path):
 
     model = VisualFeatureStiseNet(dataclasses.replace(config, kin_dim=len(spec.kin_features))).eval()
     cache = compute_visual_features(train_set, spec, model.frame_features, batch_size=7)
-    width = model.extractors["vis"].trunk.out_channels
+    width = model.extractors["vis"].n_features
     assert set(cache) == {"trial000", "trial001"} and cache["trial000"].shape == (20, width)
     torch.save(cache, tmp_path / "features.pt")
     cache = torch.load(tmp_path / "features.pt", weights_only=True)
@@ -370,6 +370,31 @@ def test_frozen_trunk_training_and_prediction_from_images(tmp_path):
     batch = {k: v[None] for k, v in data_set[0].items()}
     assert run(batch).shape == (1, 8, 3)
     assert run.predict_trial(data[0]).shape == (60,)
+
+
+def test_mask_channel_from_the_unet_ignores_the_input_masks(tmp_path):
+    """mask_channel "unet": the run carries the U-Net, and channel 3 of its input no longer matters."""
+    torch.manual_seed(0)
+    unet = UNet(width=4, depth=2)
+    torch.save(unet.state_dict(), tmp_path / "unet.pt")
+    data = trials(range(2), n_frames=60, images=True)
+    with pytest.raises(ValueError, match="mask_channel is 'unet' without a U-Net"):
+        train(train_config(model=tiny_config(modalities=("vis", "kin"), mask_channel="unet")), data, None,
+              tmp_path / "bad", max_steps=1, progress=False)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="mask_channel is 'unet' without a mask channel"):
+        tiny_config(modalities=("kin",), mask_channel="unet")
+    config = train_config(model=tiny_config(modalities=("vis", "kin"), mask_channel="unet"), freeze_vis_trunk=True,
+                          unet_init=str(tmp_path / "unet.pt"))
+    train(config, data, None, tmp_path / "run", max_steps=3, progress=False)
+    run = load_run(tmp_path / "run")
+    assert all(torch.equal(v, run.model.unet.state_dict()[k]) for k, v in unet.state_dict().items())
+    batch = {k: v[None] for k, v in WindowDataset(data, run.spec, t_obs=8, stride=8)[0].items()}
+    other = dict(batch, vis=batch["vis"].clone())
+    other["vis"][:, :, 3] = 1.0 - other["vis"][:, :, 3]  # another mask channel, the same RGB
+    torch.testing.assert_close(run(batch), run(other))
+    images = batch["vis"][0]
+    torch.testing.assert_close(run.model.frame_features(images), run.model.frame_features(other["vis"][0]))
 
 
 # (f) DistributedDataParallel ---------------------------------------------------------------------

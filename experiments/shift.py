@@ -1,0 +1,114 @@
+"""Train clean, test shifted, and the converse (domain randomisation): ``stise shift`` on the invariance preset.
+
+Two calls of the protocol (:mod:`eval.shift`), sharing one test sweep (3 held-out surgeon_e
+episodes, one per technique, at the nominal level and at severities 1, 3, 5 of every factor):
+
+- ``nominal``: every model trained on nominal data, 3 seeds;
+- ``random``: every model trained on randomised data (every factor drawn from its random
+  distribution), ``--random-seeds`` seeds (default 1: the CPU budget).
+
+Models: vision-only NA, kinematics-only NA, fused NA (the CE reference), NO and StiseNet (fused),
+causal, ``--max-steps`` predictor updates each (StiseNet and NO: 6x the updates under the 1:5
+schedule). Visual models: a U-Net pre-trained per regime (150 updates) initialises the frozen trunk
+and predicts the mask channel.
+
+    python experiments/shift.py --out runs/shift-exp
+
+Every step resumes when the script is run again. The tables are merged into
+experiments/results/shift.{md,json} and the accuracy-against-severity curves drawn into
+experiments/results/shift.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from stisebench.cli import main as stise
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def _call(argv: list[str], out: Path) -> float:
+    """Run one ``stise shift`` (resumed when done before); its wall time (s), summed over the calls that worked."""
+    timing = out / "wall.json"
+    finished_before = (out / "shift.json").exists() and timing.exists()
+    print("$ stise " + " ".join(argv), flush=True)
+    start = time.perf_counter()
+    if stise(argv) != 0:
+        raise SystemExit(f"failed: stise {' '.join(argv)}")
+    wall = json.loads(timing.read_text())["wall_s"] if timing.exists() else 0.0
+    if not finished_before:
+        wall += time.perf_counter() - start
+        timing.write_text(json.dumps({"wall_s": round(wall, 1)}))
+    return wall
+
+
+def _figure(merged: dict, target: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from eval.report import draw_curve
+    from eval.shift import curves
+
+    drawn = curves(merged)
+    cols = 4
+    rows = -(-len(drawn) // cols)
+    figure = Figure(figsize=(4.2 * cols, 3.0 * rows), dpi=90, layout="constrained")
+    FigureCanvasAgg(figure)
+    for i, curve in enumerate(drawn):
+        ax = figure.add_subplot(rows, cols, i + 1)
+        draw_curve(ax, curve)
+        ax.set_ylim(0, 100)
+        if i:
+            ax.get_legend().remove()
+    figure.savefig(target, metadata={"Software": None})
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/shift-exp")
+    ap.add_argument("--seeds", default="0,1,2", help="seeds of the nominal regime")
+    ap.add_argument("--random-seeds", default="0", help="seeds of the randomised regime ('' skips it)")
+    ap.add_argument("--severities", default="1,3,5")
+    ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    out = Path(args.out)
+    common = ["--preset", "invariance", "--severities", args.severities, "--max-steps", str(args.max_steps),
+              "--workers", str(args.workers), "--no-progress"]
+    calls = [("nominal", args.seeds)] + ([("random", args.random_seeds)] if args.random_seeds else [])
+    wall, merged = 0.0, None
+    for regime, seeds in calls:
+        folder = out / regime
+        folder.mkdir(parents=True, exist_ok=True)
+        if regime != "nominal" and not (folder / "test").exists():
+            (folder / "test").symlink_to((out / "nominal" / "test").resolve())  # one test sweep for both
+        wall += _call(["shift", "--train", regime, "--seeds", seeds, "--out", str(folder), *common], folder)
+        result = json.loads((folder / "shift.json").read_text())
+        if merged is None:
+            merged = dict(result, seeds={regime: result["seeds"]})
+        else:
+            merged["regimes"] += result["regimes"]
+            merged["seeds"][regime] = result["seeds"]
+            for key in ("summary", "per_factor", "rows"):
+                merged[key] += result[key]
+    merged.update(command="python experiments/shift.py " + " ".join(sys.argv[1:]), wall_s=round(wall, 1),
+                  machine=f"{os.cpu_count()} CPU cores")
+    from eval.shift import to_markdown
+
+    text = to_markdown(dict(merged, seeds=[f"{r}: {s}" for r, s in merged["seeds"].items()]))
+    text = text.replace("\n", f"\n\n`{merged['command']}`: {wall / 60:.1f} min on {merged['machine']}.\n", 1)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "shift.json").write_text(json.dumps(merged, indent=1))
+    (RESULTS / "shift.md").write_text(text)
+    _figure(merged, RESULTS / "shift.png")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
