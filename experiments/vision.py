@@ -135,8 +135,8 @@ def _markdown(result: dict) -> str:
         for model, c in final["summary"].items():
             lines.append(f"| {model} | " + " | ".join(f"{c[m][0]:.1f} ± {c[m][1]:.1f}"
                                                         for m in ("accuracy", "edit", "f1@10", "f1@50")) + " |")
-        lines += ["", "The fused NA's visual features carry weight: its accuracy with the video blanked "
-                  "(every frame black, the same run) is "
+        lines += ["", "How much the fused NA reads its images: the same runs scored with the video blanked "
+                  "(every frame black) reach "
                   f"{final['blank']['accuracy'][0]:.1f} ± {final['blank']['accuracy'][1]:.1f} % against "
                   f"{final['summary']['na']['accuracy'][0]:.1f} ± {final['summary']['na']['accuracy'][1]:.1f} % "
                   "with it."]
