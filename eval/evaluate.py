@@ -359,7 +359,8 @@ def to_markdown(result: dict) -> str:
                   "|---|" + "---|" * (len(METRICS) + len(columns))]
         for row in table["rows"]:
             cells = [f"{row[m]:.1f} ± {row[m + '_std']:.1f}" for m in METRICS] + [f"{row['accuracy_pooled']:.1f}"]
-            cells += ["—" if row.get(k) is None else f"{row[k]:g}" for k in TRAINING_FIELDS]
+            cells += ["—" if row.get(k) is None else f"{row[k]:g}" for k in ("p1_updates", "updates", "best_step",
+                                                                            "wall_s")]  # the columns' order
             lines.append(f"| {row['model']} | " + " | ".join(cells) + " |")
         lines.append("")
         if table.get("per_split"):

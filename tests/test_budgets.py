@@ -91,7 +91,10 @@ def test_variants_in_one_evaluation_get_equal_p1_budgets(tmp_path):
     rows = {r["model"]: r for r in result["tables"][0]["rows"]}
     assert rows["stisenet"]["p1_updates"] == rows["na"]["p1_updates"] == 4.0 and rows["no"]["updates"] == 19.0
     assert result["budget_unit"] == "p1" and "4 P1 updates per run" in (tmp_path / "p1" / "results.md").read_text()
-    assert "| P1 updates | updates | best step | wall (s) |" in (tmp_path / "p1" / "results.md").read_text()
+    md = (tmp_path / "p1" / "results.md").read_text()
+    assert "| P1 updates | updates | best step | wall (s) |" in md
+    stisenet_row = next(line for line in md.splitlines() if line.startswith("| stisenet |"))
+    assert stisenet_row.split(" | ")[-4:-2] == ["4", "19"]  # P1 updates, then every update
 
     same_updates = evaluate(data, splits[:1], base, tmp_path / "updates", models=("stisenet", "na"),
                             settings=("causal",), max_steps=6, budget_unit="updates", progress=False)
