@@ -316,12 +316,11 @@ def aggregate(results: dict[str, list[dict]], *, reference: str, severities: lis
                 rel = [(f, v) for f, v in rel if v is not None]
                 rmces.append(float(np.mean([v for _, v in rel])) if rel else None)
                 used.append(len(rel))
-            clean = _stat([r["summary"][model]["clean"]["accuracy"] for r in seeded])
-            perturbed = _stat([r["summary"][model]["perturbed"]["accuracy"] for r in seeded])
-            summary.append({"regime": regime, "model": model, "clean": clean[0], "clean_std": clean[1],
-                            "perturbed": perturbed[0], "perturbed_std": perturbed[1],
-                            "mce": _stat(mces)[0], "mce_std": _stat(mces)[1],
-                            "relative_mce": _stat(rmces)[0], "relative_mce_std": _stat(rmces)[1],
+            stats = {"clean": _stat([r["summary"][model]["clean"]["accuracy"] for r in seeded]),
+                     "perturbed": _stat([r["summary"][model]["perturbed"]["accuracy"] for r in seeded]),
+                     "mce": _stat(mces), "relative_mce": _stat(rmces)}
+            summary.append({"regime": regime, "model": model,
+                            **{k: v for key, (mean, std) in stats.items() for k, v in ((key, mean), (f"{key}_std", std))},
                             "relative_mce_factors": min(used)})
     return {"format_version": FORMAT_VERSION, "regimes": list(results), "models": models, "reference": reference,
             "factors": factors, "severities": severities, "seeds": seeds,
