@@ -27,10 +27,13 @@ C, one row per model frame) and at level s (codes P of the same frames), the mea
 ``||P_t - C_t||_2``, averaged over trials, divided by the clean codes' spread: the root mean
 squared distance of all clean codes (every frame of every trial) to their mean. 0 means the code
 ignores the factor; 1 is a move as large as the typical spread of the code over a procedure. The
-nominal level's drift is 0 by definition (its codes are the clean ones).
+nominal level's drift is 0 by definition (its codes are the clean ones). A factor that changes the
+motion itself (``surgeon.variation`` retimes the suture) leaves no frame-to-frame pairs: its drift is
+None.
 
 **Nuisance probe**: how linearly decodable the level is from each code. Samples are model frames
-(at most ``probe_frames`` per trial and level, evenly spaced, the same frames at every level),
+(at most ``probe_frames`` per trial and level, evenly spaced, the same frames at every level; at the
+same fractions of the trial where a factor retimes it),
 the target is the level (nominal included as a class), the probe a standardised
 ``LogisticRegression``; its accuracy is cross-validated *over trials* (``GroupKFold``, a
 trial's renderings at all levels in the same fold, so the probe never sees the test trial at any
@@ -411,8 +414,9 @@ def _level_entry(level: Level, renderings, gts, names, clean) -> dict[str, Any]:
     drift: dict[str, Any] = {}
     for n in names:
         rendered = renderings[path][n]
-        if rendered[0].codes is None or clean is None:
-            drift[n] = None
+        if rendered[0].codes is None or clean is None or any(
+                len(r.codes["e1"]) != len(b.codes["e1"]) for r, b in zip(rendered, clean[0][n])):
+            drift[n] = None  # no codes, no clean baseline, or a factor that retimes the suture (no frame pairs)
         elif level.is_nominal:
             drift[n] = {"e1": 0.0, "e2": 0.0}
         else:
@@ -454,8 +458,14 @@ def _probe(levels: list[list[_Rendering]], probe_frames: int, folds: int, seed: 
     n_levels, n_trials = len(levels), len(levels[0])
     if n_levels < 2:
         return None
-    picks = [np.unique(np.linspace(0, len(r.codes["e1"]) - 1, min(probe_frames, len(r.codes["e1"]))).round()
-                       .astype(np.int64)) for r in levels[0]]
+    # the same number of frames per trial at every level, at the same fractions of each rendering's length
+    # (the same frames where a factor keeps the timing; a style factor may retime the suture)
+    sizes = [min(probe_frames, *(len(lv[t].codes["e1"]) for lv in levels)) for t in range(n_trials)]
+
+    def pick(rendering, t: int) -> np.ndarray:
+        return np.linspace(0, len(rendering.codes["e1"]) - 1, sizes[t]).round().astype(np.int64)
+
+    picks = [pick(r, t) for t, r in enumerate(levels[0])]
     if n_trials >= 2:
         n_splits = min(folds, n_trials)
         group_of = [np.full(len(p), t) for t, p in enumerate(picks)]
@@ -470,7 +480,7 @@ def _probe(levels: list[list[_Rendering]], probe_frames: int, folds: int, seed: 
     groups = np.concatenate([g for _ in range(n_levels) for g in group_of])
     out: dict[str, Any] = {"chance": 100.0 / n_levels, "n_samples": int(target.size), "n_levels": n_levels, "cv": cv}
     for code in ("e1", "e2"):
-        x = np.concatenate([r.codes[code][p] for lv in levels for r, p in zip(lv, picks)]).astype(np.float64)
+        x = np.concatenate([r.codes[code][pick(r, t)] for lv in levels for t, r in enumerate(lv)]).astype(np.float64)
         probe = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, random_state=seed))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)

@@ -141,6 +141,26 @@ def test_probe_decodes_the_level_from_the_code_that_holds_it(rng):
     assert probe["e1"] == pytest.approx(100 / 3)  # the same code at every level: one guess for all three
 
 
+def test_a_factor_that_retimes_the_suture_has_no_drift_and_a_probe_at_matched_fractions(rng):
+    # a style factor (surgeon.variation) changes each trial's length: no frame pairs for drift, and the
+    # probe takes the same number of frames per trial at every level, at the same fractions of its length
+    from eval.robustness import Level, _level_entry, _spreads
+
+    lengths = {"nominal": [50, 40], "s5": [37, 61]}
+    renderings = {name: {"m": [_Rendering(np.zeros(n, np.int64), {"e1": rng.normal(size=(n, 4)) + (name == "s5"),
+                                                                   "e2": rng.normal(size=(n, 4))}) for n in ns]}
+                  for name, ns in lengths.items()}
+    gts = {name: [np.zeros(n, np.int64) for n in ns] for name, ns in lengths.items()}
+    clean = (renderings["nominal"], _spreads(renderings["nominal"], {"m": True}))
+    level = Level("surgeon.variation", "s5", 5.0, "s5")
+    entry = _level_entry(level, renderings, gts, ["m"], clean)
+    assert entry["drift"]["m"] is None and entry["scores"]["m"]["accuracy"] == 100.0
+    probe = _probe([renderings["nominal"]["m"], renderings["s5"]["m"]], probe_frames=30, folds=2, seed=0)
+    assert probe["n_samples"] == 2 * (30 + 30)
+    probe = _probe([renderings["nominal"]["m"], renderings["s5"]["m"]], probe_frames=45, folds=2, seed=0)
+    assert probe["n_samples"] == 2 * (37 + 40)  # each trial's shortest rendering bounds its frames
+
+
 def test_metric_averaging_matches_score_trials(bench, robustness):
     _, sweep, runs = bench
     _, result = robustness
