@@ -2,7 +2,8 @@
 
 Every verb has ``--help``, takes a config file (``--config FILE``, JSON) and/or flags (flags win),
 writes its resolved config as JSON next to its output, shows a progress bar on long work, and on
-bad input exits with status 2 and a one-line message (no traceback), writing nothing.
+bad input exits with status 2 and a one-line message (no traceback), writing nothing;
+``STISE_TRACEBACK=1`` shows the traceback instead (a ``ValueError`` may come from a bug, not the input).
 """
 
 from __future__ import annotations
@@ -253,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (CliError, DataError, ValueError, FileNotFoundError, PermissionError) as e:  # DataError: bad stored data
+        if os.environ.get("STISE_TRACEBACK"):  # a ValueError may be a bug, not bad input: show where it rose
+            raise
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"stise {args.verb}: error: {msg}", file=sys.stderr)
         return 2

@@ -147,18 +147,11 @@ class TrainingPlan:
 
     def _pretrain_unet(self, on_unet) -> dict | None:
         """Train the U-Net into ``unet_path`` unless an identical one (same config, same trials) is there."""
-        from stisenet.segmentation import UNET_CONFIG_FILE, UNET_FILE, train_unet
+        from stisenet.segmentation import UNET_FILE, train_unet, trained_unet
 
         folder = Path(self.unet_path).parent
-        info = folder / UNET_CONFIG_FILE
-        if Path(self.unet_path).is_file() and info.is_file():
-            try:
-                done = json.loads(info.read_text())
-                if (done.get("config") == self.pretrain.to_dict()
-                        and done.get("trials", {}).get("train") == [t.id for t in self.train_trials]):
-                    return None
-            except json.JSONDecodeError:
-                pass
+        if trained_unet(self.pretrain, self.train_trials, folder) is not None:
+            return None
         _, report = train_unet(self.pretrain, self.train_trials, self.val_trials, folder, device=self.device,
                                progress=self.progress)
         if on_unet is not None:

@@ -45,7 +45,7 @@ from stisenet.trial import Trial
 from stisenet.unet import PAPER_CLASSES, UNet, to_paper_classes
 
 __all__ = ["UNET_CONFIG_FILE", "UNET_FILE", "SegmentationConfig", "load_unet", "segmentation_frames",
-           "segmentation_iou", "train_unet"]
+           "segmentation_iou", "train_unet", "trained_unet"]
 
 UNET_FILE = "unet.pt"
 UNET_CONFIG_FILE = "unet.json"
@@ -207,6 +207,25 @@ def _class_weights(target: torch.Tensor, n_classes: int, mode: str) -> torch.Ten
 
 
 # ------------------------------------------------------------------ training --------------------
+
+def trained_unet(config: SegmentationConfig, train_trials: Sequence[Trial], folder: str | Path) -> Path | None:
+    """``folder``'s U-Net file when ``train_unet`` made it with this config on these training trials, else None.
+
+    What lets a rerun skip a U-Net it trained before: ``unet.json`` records both. An unreadable
+    ``unet.json`` counts as no U-Net (it is trained again).
+    """
+    folder = Path(folder)
+    info = folder / UNET_CONFIG_FILE
+    if not ((folder / UNET_FILE).is_file() and info.is_file()):
+        return None
+    try:
+        done = json.loads(info.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    same = (isinstance(done, dict) and done.get("config") == config.to_dict()
+            and done.get("trials", {}).get("train") == [t.id for t in train_trials])
+    return folder / UNET_FILE if same else None
+
 
 def train_unet(config: SegmentationConfig, train_trials: Sequence[Trial], val_trials: Sequence[Trial] | None = None,
                out_dir: str | Path | None = None, *, device: str | torch.device = "cpu",

@@ -357,3 +357,19 @@ def test_what_a_kill_leaves_before_the_header_is_resumed(tmp_path):
     (other / "episodes" / "ep00000").mkdir(parents=True)  # an episode without a header is someone else's
     with pytest.raises(SpecError, match="holds no dataset"):
         prepare_output(other, header)
+
+
+def test_a_value_error_is_one_line_unless_stise_traceback_asks_for_the_traceback(monkeypatch, capsys, tmp_path):
+    import stisebench.cli as cli
+
+    def bug(args):
+        raise ValueError("operands could not be broadcast together")
+
+    monkeypatch.setattr(cli, "_generate", bug)
+    argv = ["generate", "--preset", "tiny", "--out", str(tmp_path / "out")]
+    monkeypatch.delenv("STISE_TRACEBACK", raising=False)
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err == "stise generate: error: operands could not be broadcast together\n"
+    monkeypatch.setenv("STISE_TRACEBACK", "1")
+    with pytest.raises(ValueError, match="broadcast"):
+        cli.main(argv)
