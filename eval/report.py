@@ -64,7 +64,7 @@ from typing import Any
 
 from eval.metrics import METRICS
 from generators.fileio import atomic_write_text
-from stisenet.variants import ADVERSARIAL
+from stisenet.variants import ADVERSARIAL, P1_PHASES
 
 __all__ = ["draw_curve", "find_files", "render_report", "write_report"]
 
@@ -259,12 +259,11 @@ def _one_run(run: Path, root: Path, open_: bool) -> str:
         ["t_obs / fps", f"{model.get('t_obs')} / {model.get('fps')}"],
         ["inference / chunk length", f"{model.get('inference', 'window')} / {train.get('chunk_length')}"],
         ["batch size", train.get("batch_size")], ["lr", model.get("lr")],
-        ["P1 : P2 schedule", f"{model.get('p1_steps')} : {model.get('p2_steps')}"
-         if model.get("variant") in ADVERSARIAL else "P1 only"],
+        ["adversarial recipe", _recipe(model) if model.get("variant") in ADVERSARIAL else "P1 only"],
         ["training trials", len(config.get("trials", {}).get("train", []))],
         ["validation trials", len(config.get("trials", {}).get("val", []))],
         ["budget unit", train.get("budget_unit", "updates")], ["patience", train.get("patience", 0)],
-        ["updates logged (P1)", f"{len(log)} ({sum(1 for line in log if line.get('phase') == 'p1')})"],
+        ["updates logged (P1)", f"{len(log)} ({sum(1 for line in log if line.get('phase') in P1_PHASES)})"],
         ["best step", done.get("best_step")], ["stopped early", done.get("stopped_early")],
         ["training loop time (s)", done.get("wall_s")],
     ]
@@ -295,6 +294,17 @@ def _loss_terms(log: list[dict]) -> list[str]:
     for line in log:
         terms += [k for k, v in line.items() if k not in _NOT_LOSSES and k not in terms and _is_number(v)]
     return terms
+
+
+def _recipe(model: dict) -> str:
+    """The adversarial recipe in words: ``"1 : 5 alternation, γ 1, δ 1"`` (with its warm-up)."""
+    if model.get("adversary", "alternate") == "reversal":
+        text = "gradient reversal"
+    else:
+        text = f"{model.get('p1_steps')} : {model.get('p2_steps')} alternation"
+    if model.get("warmup_steps"):
+        text = f"{model['warmup_steps']} warm-up updates, then {text}"
+    return f"{text}, γ {model.get('gamma')}, δ {model.get('delta')}"
 
 
 def _training_panels(log: list[dict], val: list[dict], terms: list[str], marks: dict) -> list[tuple[str, Callable]]:
@@ -722,6 +732,14 @@ def _section_shift(root: Path) -> str:
             parts.append(_table(["factor", *(f"CE / rel. CE {m}" for m in models)],
                                 [[f, *(f"{_pm_cell(by[(f, m)], 'ce', 2)} / {_pm_cell(by[(f, m)], 'relative_ce', 2)}"
                                        for m in models)] for f in factors]))
+        bites = data.get("sensitivity") or []
+        if bites:
+            parts.append("<h4>Does each factor bite? (its probe: the NA reading only what it changes, trained on "
+                         "nominal data)</h4>")
+            parts.append(_table(["factor", "kind", "probe", "accuracy by severity", "drop", "monotone", "bites"],
+                                [[r["factor"], r["kind"], r["model"],
+                                  " → ".join(f"{a:.1f}" for a in r["accuracy"]), f"{r['drop']:.1f}",
+                                  "yes" if r["monotone"] else "no", "yes" if r["bites"] else "no"] for r in bites]))
     return "\n".join(parts)
 
 

@@ -39,6 +39,14 @@ Steps (each resumes; rerunning the same call finishes an interrupted one):
    ``OUT/curves.json`` holds accuracy against severity per factor (a series per model and regime),
    which ``stise report`` draws with the tables.
 
+   - ``sensitivity`` (per factor, regime ``nominal``): the test bed's own check that a factor bites.
+     The probe is the single-input NA that reads what the factor changes (:data:`PROBES`: the
+     vision-only ``na:vis`` for image, light, camera, tissue and instrument factors, the
+     kinematics-only ``na:kin`` for kinematic and style factors); the row gives its accuracy at
+     every severity, the ``drop`` from nominal to the highest severity, whether accuracy never
+     rises with severity (``monotone``, on the means over seeds) and whether the drop is at least
+     :data:`BITE` points (``bites``).
+
 A relative mCE below 1 means a model loses less accuracy under the shifts than the reference does.
 The reference defaults to the fused NA (``"na"``), the paper's non-adversarial ablation.
 """
@@ -58,6 +66,12 @@ from generators.fileio import atomic_write_text
 from generators.spec import DatasetSpec, SpecError
 
 FORMAT_VERSION = 1
+#: Factor kind (:data:`generators.nuisance.KINDS`) -> the model whose accuracy shows whether the
+#: factor bites: the NA that reads only what the factor changes.
+PROBES = {"structural": "na:vis", "parametric": "na:vis", "dynamic": "na:vis", "image": "na:vis",
+          "kinematic": "na:kin", "style": "na:kin"}
+#: Points of accuracy a factor's highest severity must cost its probe model to count as biting.
+BITE = 10.0
 #: Training regimes: the nuisance spec of the training dataset.
 REGIMES: dict[str, dict] = {"nominal": {"*": "default"}, "random": {"*": "random"}}
 #: The models of the protocol: vision-only, kinematics-only and fused NA, then NO and StiseNet (fused).
@@ -238,18 +252,15 @@ def _row_name(model: str, setting: str, settings: Sequence[str]) -> str:
 
 def _unet(trials, config, folder: Path, steps: int, device: str, progress: bool) -> Path:
     """The regime's U-Net, trained on its train split (scored on val) unless the same one is there."""
-    from stisenet.segmentation import UNET_CONFIG_FILE, UNET_FILE, SegmentationConfig, train_unet
+    from stisenet.segmentation import UNET_FILE, SegmentationConfig, train_unet, trained_unet
 
     m = config.model
     seg = SegmentationConfig(steps=steps, width=m.vis_width, depth=m.vis_depth, image_size=m.image_size,
                              seed=config.seed)
     train = [t for t in trials if t.meta["split"] == "train"]
     val = [t for t in trials if t.meta["split"] == "val"] or None
-    info = folder / UNET_CONFIG_FILE
-    if (folder / UNET_FILE).is_file() and info.is_file():
-        done = json.loads(info.read_text())
-        if done.get("config") == seg.to_dict() and done.get("trials", {}).get("train") == [t.id for t in train]:
-            return folder / UNET_FILE
+    if trained_unet(seg, train, folder):
+        return folder / UNET_FILE
     _say(progress, f"U-Net: {steps} updates on {len(train)} training episodes")
     train_unet(seg, train, val, folder, device=device, progress=progress)
     return folder / UNET_FILE
@@ -322,10 +333,57 @@ def aggregate(results: dict[str, list[dict]], *, reference: str, severities: lis
             summary.append({"regime": regime, "model": model,
                             **{k: v for key, (mean, std) in stats.items() for k, v in ((key, mean), (f"{key}_std", std))},
                             "relative_mce_factors": min(used)})
-    return {"format_version": FORMAT_VERSION, "regimes": list(results), "models": models, "reference": reference,
-            "factors": factors, "severities": severities, "seeds": seeds,
-            "averaging": "per seed: per test trial, then mean over trials; then mean (± std) over seeds",
-            "summary": summary, "per_factor": per_factor, "rows": rows}
+    out = {"format_version": FORMAT_VERSION, "regimes": list(results), "models": models, "reference": reference,
+           "factors": factors, "severities": severities, "seeds": seeds,
+           "averaging": "per seed: per test trial, then mean over trials; then mean (± std) over seeds",
+           "summary": summary, "per_factor": per_factor, "rows": rows}
+    return out | {"sensitivity": sensitivity(out)}
+
+
+def sensitivity(result: dict, regime: str = "nominal", bite: float = BITE) -> list[dict]:
+    """Whether each factor bites: its probe model's accuracy by severity (module notes, ``sensitivity``).
+
+    Parameters
+    ----------
+    result : dict
+        ``aggregate`` output (its ``rows``).
+    regime : str
+        The training regime whose models probe (a factor bites a model not trained against it).
+    bite : float
+        Points of accuracy the highest severity must cost.
+
+    Returns
+    -------
+    list of dict
+        Per factor whose probe model was trained in ``regime``: ``factor``, ``kind``, ``model``,
+        ``accuracy`` (severity 0, then each severity), ``drop``, ``monotone``, ``bites``. Empty
+        when the regime was not run.
+
+    Examples
+    --------
+    >>> rows = [{"regime": "nominal", "model": "na:kin", "factor": "kinematics.noise", "severity": s, "accuracy": a}
+    ...         for s, a in ((0, 80.0), (1, 80.0), (3, 75.0), (5, 60.0))]
+    >>> [(r["drop"], r["monotone"], r["bites"]) for r in sensitivity({"rows": rows, "factors": ["kinematics.noise"]})]
+    [(20.0, True, True)]
+    """
+    from generators.nuisance import FACTORS
+
+    out = []
+    for factor in result["factors"]:
+        if factor not in FACTORS:
+            continue  # not a nuisance factor of this generator
+        kind = FACTORS[factor].kind
+        model = PROBES[kind]
+        rows = sorted((r for r in result["rows"] if r["regime"] == regime and r["model"] == model
+                       and r["factor"] == factor), key=lambda r: r["severity"])
+        if not rows:
+            continue
+        accs = [r["accuracy"] for r in rows]
+        drop = round(accs[0] - accs[-1], 2)
+        out.append({"factor": factor, "kind": kind, "model": model, "severities": [r["severity"] for r in rows],
+                    "accuracy": accs, "drop": drop, "monotone": all(b <= a for a, b in zip(accs, accs[1:])),
+                    "bites": drop >= bite})
+    return out
 
 
 def _pm(mean: float | None, std: float | None, digits: int = 1) -> str:
@@ -337,7 +395,9 @@ def _pm(mean: float | None, std: float | None, digits: int = 1) -> str:
 def to_markdown(result: dict) -> str:
     """``shift.md``: the summary, the CE of every factor, and accuracy by severity, per regime."""
     sev = result["severities"]
-    lines = [f"# Train clean, test shifted ({len(result['seeds'])} seed(s): {result['seeds']})", "",
+    seeds = result["seeds"]
+    seeds = "; ".join(map(str, seeds)) if seeds and isinstance(seeds[0], str) else f"{len(seeds)} seed(s): {seeds}"
+    lines = [f"# Train clean, test shifted ({seeds})", "",
              f"Reference for CE: `{result['reference']}`. {result['averaging']}.", ""]
     for regime in result["regimes"]:
         lines += [f"## Trained on {regime} data", "",
@@ -357,6 +417,18 @@ def to_markdown(result: dict) -> str:
                 p = pf[(model, factor)]
                 lines.append(f"| {factor} | {model} | " + " | ".join(_pm(r["accuracy"], r["accuracy_std"]) for r in accs)
                              + f" | {_pm(p['ce'], p['ce_std'], 2)} | {_pm(p['relative_ce'], p['relative_ce_std'], 2)} |")
+        lines.append("")
+    rows = result.get("sensitivity") or []
+    if rows:
+        sev = rows[0]["severities"]
+        lines += ["## Does each factor bite? (models trained on nominal data)", "",
+                  f"The probe of a factor is the NA reading only what it changes; it bites when its highest severity "
+                  f"costs at least {BITE:g} points.", "",
+                  "| factor | kind | probe | " + " | ".join(f"s{s}" for s in sev) + " | drop | monotone | bites |",
+                  "|---|---|---|" + "---|" * (len(sev) + 3)]
+        for r in rows:
+            lines.append(f"| {r['factor']} | {r['kind']} | {r['model']} | " + " | ".join(f"{a:.1f}" for a in r["accuracy"])
+                        + f" | {r['drop']:.1f} | {'yes' if r['monotone'] else 'no'} | {'yes' if r['bites'] else 'no'} |")
         lines.append("")
     return "\n".join(lines)
 

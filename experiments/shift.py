@@ -8,8 +8,9 @@ episodes, one per technique, at the nominal level and at severities 1, 3, 5 of e
   distribution), ``--random-seeds`` seeds (default 1: the CPU budget).
 
 Models: vision-only NA, kinematics-only NA, fused NA (the CE reference), NO and StiseNet (fused),
-causal, ``--max-steps`` predictor updates each (StiseNet and NO: 6x the updates under the 1:5
-schedule). Visual models: a U-Net pre-trained per regime (150 updates) initialises the frozen trunk
+causal, ``--max-steps`` predictor updates each (StiseNet and NO: the paper's recipe,
+``{"model": {"recipe": "paper"}}``, so 6x the updates under its 1:5 schedule; the table was made
+before the recipe search of experiments/recipes.py). Visual models: a U-Net pre-trained per regime (150 updates) initialises the frozen trunk
 and predicts the mask channel.
 
     python experiments/shift.py --out runs/shift-exp
@@ -33,10 +34,17 @@ from stisebench.cli import main as stise
 RESULTS = Path(__file__).parent / "results"
 
 
-def _call(argv: list[str], out: Path) -> float:
-    """Run one ``stise shift`` (resumed when done before); its wall time (s), summed over the calls that worked."""
+def _call(argv: list[str], out: Path, tables_only: bool = False) -> float:
+    """Run one ``stise shift`` (resumed when done before); its wall time (s), summed over the calls that worked.
+
+    ``tables_only``: read the finished call's wall time and run nothing (its shift.json must be there).
+    """
     timing = out / "wall.json"
     finished_before = (out / "shift.json").exists() and timing.exists()
+    if tables_only:
+        if not finished_before:
+            raise SystemExit(f"--tables-only: {out} has no finished shift.json and wall.json; run without it")
+        return json.loads(timing.read_text())["wall_s"]
     print("$ stise " + " ".join(argv), flush=True)
     start = time.perf_counter()
     if stise(argv) != 0:
@@ -77,9 +85,14 @@ def main() -> None:
     ap.add_argument("--severities", default="1,3,5")
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--tables-only", action="store_true",
+                    help="rebuild the merged tables and figure from the finished calls' shift.json, running nothing")
     args = ap.parse_args()
     out = Path(args.out)
-    common = ["--preset", "invariance", "--severities", args.severities, "--max-steps", str(args.max_steps),
+    recipe = out / "train.json"  # the recipe the committed table was made with (it predates the search)
+    recipe.parent.mkdir(parents=True, exist_ok=True)
+    recipe.write_text(json.dumps({"model": {"recipe": "paper"}}))
+    common = ["--preset", "invariance", "--train-config", str(recipe), "--severities", args.severities, "--max-steps", str(args.max_steps),
               "--workers", str(args.workers), "--no-progress"]
     calls = [("nominal", args.seeds)] + ([("random", args.random_seeds)] if args.random_seeds else [])
     wall, merged = 0.0, None
@@ -88,7 +101,8 @@ def main() -> None:
         folder.mkdir(parents=True, exist_ok=True)
         if regime != "nominal" and not (folder / "test").exists():
             (folder / "test").symlink_to((out / "nominal" / "test").resolve())  # one test sweep for both
-        wall += _call(["shift", "--train", regime, "--seeds", seeds, "--out", str(folder), *common], folder)
+        wall += _call(["shift", "--train", regime, "--seeds", seeds, "--out", str(folder), *common], folder,
+                      args.tables_only)
         result = json.loads((folder / "shift.json").read_text())
         if merged is None:
             merged = dict(result, seeds={regime: result["seeds"]})
@@ -97,7 +111,11 @@ def main() -> None:
             merged["seeds"][regime] = result["seeds"]
             for key in ("summary", "per_factor", "rows"):
                 merged[key] += result[key]
-    merged.update(command="python experiments/shift.py " + " ".join(sys.argv[1:]), wall_s=round(wall, 1),
+    from eval.shift import sensitivity
+
+    merged["sensitivity"] = sensitivity(merged)
+    argv = [a for a in sys.argv[1:] if a != "--tables-only"]
+    merged.update(command="python experiments/shift.py " + " ".join(argv), wall_s=round(wall, 1),
                   machine=f"{os.cpu_count()} CPU cores")
     from eval.shift import to_markdown
 

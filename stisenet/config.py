@@ -3,7 +3,11 @@
 Defaults follow Qin et al. (2021, Sec. II-E) and docs/format.md: 10 Hz, T_obs = 20, 256x256 RGB + mask
 input, n_vis = n_kin = 40, n_evt = 4, dropout psi 0.4, a 1:5 P1:P2 schedule. The paper does not
 give the sizes of e1/e2, M, D, the visual trunk, the loss weights or the learning rate; the
-defaults here for those are ours (see the field comments).
+defaults here for those are ours (see the field comments). The adversarial recipe (schedule,
+warm-up, gamma, delta: :data:`RECIPE_FIELDS`) is the best of the search in
+``experiments/recipes.py`` (held-out technique, 3 seeds, equal P1 budgets): the paper's 1:5
+alternation with gamma = delta = 0.1. ``{"recipe": "paper"}`` (:data:`RECIPES`) restores the
+paper's setting, with the loss weights it does not give at 1.
 
 Inference modes (``inference``, :data:`INFERENCE_MODES`): ``"window"`` reads every frame of a
 trial from a window of ``t_obs`` frames, as the paper does (the window ending at the frame for a
@@ -26,6 +30,20 @@ KIN_SOURCES: tuple[str, ...] = ("psm", "all")
 KIN_CENTERS: tuple[str, ...] = ("none", "causal")
 #: How a trained model reads a whole trial: windows of t_obs frames, or one causal stream.
 INFERENCE_MODES = ("window", "stream")
+#: How the adversaries are trained against P1 (``StiseNetConfig.adversary``): ``"alternate"``, the
+#: paper's scheduled alternation (``p1_steps`` P1 updates, then ``p2_steps`` P2 updates, each side
+#: minimising its own loss with UAI's random targets), or ``"reversal"``: one joint update per batch
+#: through a gradient-reversal layer (Ganin & Lempitsky, 2015), P2 minimising its losses and P1
+#: receiving their negated gradients (:mod:`stisenet.schedule`).
+ADVERSARY_MODES = ("alternate", "reversal")
+#: Named adversarial-training recipes: partial :class:`StiseNetConfig` fields, expanded by
+#: ``StiseNetConfig.from_dict({"recipe": NAME, ...})`` (fields given beside it win). ``"paper"`` is
+#: the paper's setting (Sec. II-E: 1:5 alternation, no warm-up; the loss weights it does not give
+#: at 1). ``"default"`` is this project's defaults, found by the search of
+#: ``experiments/recipes.py`` (table in ``experiments/results/recipes.md``).
+RECIPES: dict[str, dict] = {
+    "paper": {"p1_steps": 1, "p2_steps": 5, "gamma": 1.0, "delta": 1.0, "warmup_steps": 0, "adversary": "alternate"},
+}
 #: Where the visual input's mask channel comes from (``in_channels=4``): the input's channel 3 (a
 #: simulated dataset's true masks), or a frozen segmentation U-Net inside the model that predicts it
 #: from the RGB at training and at test time, so image nuisances reach the mask as they would on video.
@@ -72,9 +90,11 @@ class StiseNetConfig:
     # objective (Eq. 4 and 9; the paper gives no values) and schedule
     alpha: float = 1.0  # L_M
     beta: float = 1.0  # L_R
-    gamma: float = 1.0  # L_f (both disentanglers)
-    delta: float = 1.0  # L_D
-    p1_steps: int = 1  # P1 updates per cycle ...
+    gamma: float = 0.1  # L_f (both disentanglers); the recipe search's choice (paper: not given; RECIPES["paper"]: 1)
+    delta: float = 0.1  # L_D; the recipe search's choice, as gamma
+    adversary: str = "alternate"  # "alternate" (the paper's schedule) or "reversal" (joint, gradient reversal)
+    warmup_steps: int = 0  # P1-only updates before adversarial training starts (L_M and L_R only; ours)
+    p1_steps: int = 1  # alternation: P1 updates per cycle ...
     p2_steps: int = 5  # ... followed by this many P2 updates
     lr: float = 1e-3  # Adam, both sides
     grad_clip: float = 1.0  # max grad norm per update; 0 disables
@@ -93,6 +113,10 @@ class StiseNetConfig:
             value = getattr(self, name)
             if not (_is_number(value) and isinstance(value, int) and value >= 1):
                 _fail(name, f"is {value!r}", "use a positive integer")
+        if not (_is_number(self.warmup_steps) and isinstance(self.warmup_steps, int) and self.warmup_steps >= 0):
+            _fail("warmup_steps", f"is {self.warmup_steps!r}", "use an integer >= 0")
+        if self.adversary not in ADVERSARY_MODES:
+            _fail("adversary", f"is {self.adversary!r}", f"use one of {ADVERSARY_MODES}")
         if self.in_channels not in (3, 4):
             _fail("in_channels", f"is {self.in_channels!r}", "use 4 (RGB + mask) or 3 (RGB only)")
         if self.mask_channel not in MASK_CHANNELS:
@@ -149,8 +173,29 @@ class StiseNetConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "StiseNetConfig":
-        """Build a config from ``to_dict`` output; unknown keys are an error, missing keys take defaults."""
+        """Build a config from ``to_dict`` output; unknown keys are an error, missing keys take defaults.
+
+        A ``"recipe"`` key names an entry of :data:`RECIPES`, whose fields fill in under the ones given.
+
+        Examples
+        --------
+        >>> cfg = StiseNetConfig.from_dict({"recipe": "paper", "gamma": 0.1})
+        >>> cfg.p1_steps, cfg.p2_steps, cfg.gamma, cfg.adversary
+        (1, 5, 0.1, 'alternate')
+        """
+        if isinstance(d, dict) and "recipe" in d:
+            d = dict(d)
+            name = d.pop("recipe")
+            if name not in RECIPES:
+                _fail("recipe", f"is {name!r}", f"use one of {tuple(RECIPES)} or give the fields themselves")
+            d = {**RECIPES[name], **d}
         return strict_from_dict(cls, d, "StiseNetConfig")
+
+
+#: The fields a recipe sets.
+RECIPE_FIELDS = ("adversary", "warmup_steps", "p1_steps", "p2_steps", "gamma", "delta")
+RECIPES["default"] = {name: getattr(StiseNetConfig, name) for name in RECIPE_FIELDS}
+assert all(set(r) == set(RECIPE_FIELDS) for r in RECIPES.values())
 
 
 def require_causal(config: StiseNetConfig) -> None:

@@ -63,6 +63,29 @@ def frame_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | No
     return ((pred - target) ** 2 * valid.unsqueeze(-1)).sum() / (valid.sum() * pred.shape[-1]).clamp(min=1)
 
 
+class _ReverseGradient(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return -grad
+
+
+def reverse_gradient(x: torch.Tensor) -> torch.Tensor:
+    """Identity forward; the negated gradient backward (Ganin & Lempitsky's gradient-reversal layer).
+
+    Examples
+    --------
+    >>> x = torch.ones(2, requires_grad=True)
+    >>> reverse_gradient(x).sum().backward()
+    >>> x.grad
+    tensor([-1., -1.])
+    """
+    return _ReverseGradient.apply(x)
+
+
 def random_code(like: torch.Tensor) -> torch.Tensor:
     """A random target for a tanh code: uniform in [-1, 1], same shape as ``like``."""
     return torch.rand_like(like) * 2 - 1
@@ -88,8 +111,10 @@ def stisenet_losses(
     -------
     dict of str to torch.Tensor
         Scalars ``loss_m`` and ``loss_p1``; unless variant "na" also ``loss_r``, ``loss_f1``,
-        ``loss_f2``, ``adv_f1``, ``adv_f2``, ``loss_p2``; for "stisenet" also ``loss_d``, ``adv_d``.
-        ``loss_p1`` is P1's objective, ``loss_p2`` P2's.
+        ``loss_f2``, ``adv_f1``, ``adv_f2``, ``loss_task``, ``loss_p2``; for "stisenet" also
+        ``loss_d``, ``adv_d``. ``loss_p1`` is P1's objective, ``loss_p2`` P2's, ``loss_task``
+        P1's without the adversarial terms (``alpha loss_m + beta loss_r``: the warm-up's objective,
+        and P1's own part of a gradient-reversal update).
     """
     terms = {"loss_m": masked_cross_entropy(out["logits"], batch["state"])}
     if config.variant not in ADVERSARIAL:  # "na" and the baselines: L_M only
@@ -101,8 +126,8 @@ def stisenet_losses(
     terms["loss_f2"] = frame_mse(out["f2"], e1.detach(), valid)
     terms["adv_f1"] = frame_mse(out["f1"], random_code(e2), valid)
     terms["adv_f2"] = frame_mse(out["f2"], random_code(e1), valid)
-    loss_p1 = (config.alpha * terms["loss_m"] + config.beta * terms["loss_r"]
-               + config.gamma * (terms["adv_f1"] + terms["adv_f2"]))
+    terms["loss_task"] = config.alpha * terms["loss_m"] + config.beta * terms["loss_r"]  # P1's non-adversarial part
+    loss_p1 = terms["loss_task"] + config.gamma * (terms["adv_f1"] + terms["adv_f2"])
     loss_p2 = config.gamma * (terms["loss_f1"] + terms["loss_f2"])
     if config.variant == "stisenet":
         if "technique" not in batch:

@@ -287,6 +287,8 @@ def load_run(run_dir: str | Path, *, device: str | torch.device = "cpu",
     saved = run_config["train"].setdefault("model", {})
     saved.setdefault("vis_grid", 1)  # a run saved before these fields: the spatial mean, no norm
     saved.setdefault("vis_norm", False)
+    saved.setdefault("warmup_steps", 0)  # ... and before the recipe's warm-up and gradient reversal
+    saved.setdefault("adversary", "alternate")
     model = build_model(TrainConfig.from_dict(run_config["train"]).model)
     model.load_state_dict(load_checkpoint(checkpoint or run_dir / CHECKPOINT_DIR / LAST_CHECKPOINT)["model"])
     run = RunModel(model, InputSpec.from_dict(run_config["inputs"]), run_config).to(device)

@@ -1,17 +1,25 @@
-"""The scheduled adversarial optimizer (paper Sec. II-E): each batch trains P1 or P2, never both.
+"""The scheduled adversarial optimizer (paper Sec. II-E), with a warm-up and a gradient-reversal variant.
 
-Cycle of ``p1_steps + p2_steps`` batches: first ``p1_steps`` P1 updates, then ``p2_steps`` P2
-updates (paper: 1:5), as :func:`stisenet.variants.phase_at` gives it (the same module counts
-training budgets in P1 updates). A P1 update back-propagates into P1's parameters only (P2's
-weights act as constants); a P2 update runs P1 without a graph and trains f1, f2, D on the
-detached codes. With
-variant "na" (and the kinematics-only baselines) there is no P2 and every batch is a P1 update. A
-frozen UNet belongs to neither group.
+Each update has a phase (:func:`stisenet.variants.phase_at`, which also counts training budgets
+in P1 updates):
+
+- ``"warmup"`` (the first ``warmup_steps`` updates): P1 alone on ``loss_task`` (L_M and L_R, no
+  adversarial term); P2 does not move.
+- ``adversary="alternate"``, the paper's: cycles of ``p1_steps`` ``"p1"`` updates, then
+  ``p2_steps`` ``"p2"`` updates (paper: 1:5). A P1 update back-propagates ``loss_p1`` into P1's
+  parameters only (P2's weights act as constants); a P2 update runs P1 without a graph and trains
+  f1, f2, D on the detached codes.
+- ``adversary="reversal"``: every update is ``"joint"``. f1, f2 and D read e1 and e2 through a
+  gradient-reversal layer; one backward pass of ``loss_task + loss_p2`` trains P2 to minimise its
+  losses and P1 to minimise its task while maximising the adversaries' losses.
+
+With variant "na" (and the kinematics-only baselines) there is no P2 and every batch is a P1
+update. A frozen UNet belongs to neither group.
 """
 
 import torch
 
-from stisenet.losses import monitor_terms, stisenet_losses
+from stisenet.losses import monitor_terms, reverse_gradient, stisenet_losses
 from stisenet.model import StiseNet
 from stisenet.variants import ADVERSARIAL, phase_at
 
@@ -38,7 +46,7 @@ class ScheduledAdversarialOptimizer:
         self.n_steps = 0
 
     def next_phase(self) -> str:
-        """``"p1"`` or ``"p2"``: the side the next ``step`` will update (:func:`phase_at`)."""
+        """The phase of the next ``step`` (:func:`phase_at`): ``"p1"``, ``"p2"``, ``"warmup"`` or ``"joint"``."""
         return phase_at(self.n_steps, self.config)
 
     def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float | str | int]:
@@ -53,28 +61,36 @@ class ScheduledAdversarialOptimizer:
         Returns
         -------
         dict
-            ``"phase"`` (``"p1"`` / ``"p2"``), ``"step"`` (index of this update), every loss
+            ``"phase"`` (see :meth:`next_phase`), ``"step"`` (index of this update), every loss
             term of ``stisenet_losses`` and every entry of ``monitor_terms`` as a float, whichever
             side ran (``acc_d`` is NaN on a batch without technique labels).
         """
         phase = self.next_phase()
         self.model.train()
         self.model.zero_grad(set_to_none=True)
-        if phase == "p1":
+        if phase in ("p1", "warmup"):
             out = self.model(batch)
             terms = stisenet_losses(out, batch, self.config)
-            terms["loss_p1"].backward(inputs=self.p1_params)
-            params, optimizer = self.p1_params, self.opt_p1
+            loss = terms["loss_p1"] if phase == "p1" else terms.get("loss_task", terms["loss_p1"])
+            loss.backward(inputs=self.p1_params)
+            params, optimizers = self.p1_params, [self.opt_p1]
+        elif phase == "joint":
+            out = self.model(batch)
+            out |= self.model.adversaries(reverse_gradient(out["e1"]), reverse_gradient(out["e2"]))
+            terms = stisenet_losses(out, batch, self.config)
+            (terms["loss_task"] + terms["loss_p2"]).backward(inputs=self.p1_params + self.p2_params)
+            params, optimizers = self.p1_params + self.p2_params, [self.opt_p1, self.opt_p2]
         else:
             with torch.no_grad():
                 out = self.model(batch)
             out |= self.model.adversaries(out["e1"], out["e2"])  # P2 outputs with a graph over P2 only
             terms = stisenet_losses(out, batch, self.config)
             terms["loss_p2"].backward()
-            params, optimizer = self.p2_params, self.opt_p2
+            params, optimizers = self.p2_params, [self.opt_p2]
         if self.config.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
-        optimizer.step()
+        for optimizer in optimizers:
+            optimizer.step()
         terms |= monitor_terms(out, batch)  # measured before this update, like the losses
         values = torch.stack([t.detach() for t in terms.values()]).tolist()  # one device sync
         report = {"phase": phase, "step": self.n_steps, **dict(zip(terms, values))}

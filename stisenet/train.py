@@ -6,7 +6,7 @@ Run folder (``out_dir``)::
                              input spec (fps, kinematic feature names, normaliser statistics, image
                              size), state and event names, technique vocabulary, trial ids, world size
     log.jsonl                one line per update: "step" (0-based update index), "epoch", "phase"
-                             ("p1"/"p2"), every loss term of ``stisenet_losses`` and every entry of
+                             ("p1"/"p2"/"warmup"/"joint"), every loss term of ``stisenet_losses`` and every entry of
                              ``monitor_terms`` (the columns below)
     val.jsonl                one line per validation: "step" (updates done), "loss_m" (mean over the
                              labelled frames of the validation windows), "accuracy" (% of those frames)
@@ -20,8 +20,9 @@ log.jsonl columns, by variant (every loss term of the batch, whichever side it u
     ``loss_m``, ``loss_p1``                              every variant (``loss_p1`` = alpha ``loss_m``
                                                          for "na" and the baselines)
     ``loss_r``, ``loss_f1``, ``loss_f2``, ``adv_f1``,    "stisenet" and "no": reconstruction, the
-    ``adv_f2``, ``loss_p2``, ``ref_f1``, ``ref_f2``      disentanglers' errors on the true and on random
-                                                         targets, P2's objective; ``ref_f1``/``ref_f2``:
+    ``adv_f2``, ``loss_p2``, ``loss_task``,             disentanglers' errors on the true and on random
+    ``ref_f1``, ``ref_f2``                               targets, P2's objective, P1's without its
+                                                         adversarial terms; ``ref_f1``/``ref_f2``:
                                                          the error of a disentangler predicting the
                                                          batch mean of its target (the codes' variance)
     ``loss_d``, ``adv_d``, ``acc_d``                     "stisenet": D's cross-entropy on the true and

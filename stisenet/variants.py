@@ -21,11 +21,14 @@ Examples
 >>> ADVERSARIAL, BASELINES, REFERENCE
 (('stisenet', 'no'), ('lstm', 'tcn'), 'na')
 >>> from stisenet.config import StiseNetConfig
->>> cfg = StiseNetConfig(variant="stisenet")  # 1 P1 update, then 5 P2 updates
+>>> cfg = StiseNetConfig(variant="stisenet", p1_steps=1, p2_steps=5, warmup_steps=0)  # the paper's 1:5
 >>> [phase_at(i, cfg) for i in range(7)]
 ['p1', 'p2', 'p2', 'p2', 'p2', 'p2', 'p1']
 >>> updates_for_budget(3, "p1", cfg), budget_done(13, "p1", cfg), budget_done(12, "p1", cfg)
 (13, 3, 2)
+>>> warm = StiseNetConfig(variant="stisenet", p1_steps=1, p2_steps=1, warmup_steps=2)
+>>> [phase_at(i, warm) for i in range(6)], updates_for_budget(4, "p1", warm)
+(['warmup', 'warmup', 'p1', 'p2', 'p1', 'p2'], 5)
 >>> updates_for_budget(3, "p1", StiseNetConfig(variant="na"))
 3
 """
@@ -38,7 +41,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # stisenet.config imports this module
     from stisenet.config import StiseNetConfig
 
-__all__ = ["ADVERSARIAL", "BASELINES", "BUDGET_UNITS", "REFERENCE", "REGISTRY", "VARIANTS", "Variant", "budget_done",
+__all__ = ["ADVERSARIAL", "BASELINES", "BUDGET_UNITS", "P1_PHASES", "PHASES", "REFERENCE", "REGISTRY", "VARIANTS",
+           "Variant", "budget_done",
            "describe", "p1_updates", "phase_at", "updates_for_budget"]
 
 
@@ -90,19 +94,37 @@ def describe(names=VARIANTS) -> str:
 BUDGET_UNITS = ("updates", "p1")
 
 
+#: What one update trains (:func:`phase_at`): P1 with the adversarial terms (``"p1"``), P2 (``"p2"``),
+#: P1 without them before adversarial training starts (``"warmup"``), or both sides at once through
+#: gradient reversal (``"joint"``). All but ``"p2"`` are P1 (predictor) updates.
+PHASES = ("p1", "p2", "warmup", "joint")
+P1_PHASES = ("p1", "warmup", "joint")
+
+
 def phase_at(step: int, config: StiseNetConfig) -> str:
-    """``"p1"`` or ``"p2"``: the side that update ``step`` (0-based) of a run of ``config`` trains."""
+    """The phase (:data:`PHASES`) of update ``step`` (0-based) of a run of ``config``.
+
+    A non-adversarial model makes P1 updates only. An adversarial one makes ``warmup_steps``
+    warm-up updates, then either joint updates (``adversary`` ``"reversal"``) or cycles of
+    ``p1_steps`` P1 and ``p2_steps`` P2 updates (``"alternate"``).
+    """
     if config.variant not in ADVERSARIAL:
         return "p1"
+    if step < config.warmup_steps:
+        return "warmup"
+    if config.adversary == "reversal":
+        return "joint"
+    step -= config.warmup_steps
     return "p1" if step % (config.p1_steps + config.p2_steps) < config.p1_steps else "p2"
 
 
 def p1_updates(updates: int, config: StiseNetConfig) -> int:
     """How many of the first ``updates`` updates of a run of ``config`` are P1 updates."""
-    if config.variant not in ADVERSARIAL:
+    if config.variant not in ADVERSARIAL or config.adversary == "reversal":
         return updates
-    cycles, rest = divmod(updates, config.p1_steps + config.p2_steps)
-    return cycles * config.p1_steps + min(rest, config.p1_steps)
+    warmup = min(updates, config.warmup_steps)
+    cycles, rest = divmod(updates - warmup, config.p1_steps + config.p2_steps)
+    return warmup + cycles * config.p1_steps + min(rest, config.p1_steps)
 
 
 def updates_for_budget(budget: int, unit: str, config: StiseNetConfig) -> int:
@@ -125,10 +147,11 @@ def updates_for_budget(budget: int, unit: str, config: StiseNetConfig) -> int:
     """
     if unit not in BUDGET_UNITS:
         raise ValueError(f"budget unit {unit!r}; use one of {', '.join(BUDGET_UNITS)}")
-    if unit == "updates" or budget == 0 or config.variant not in ADVERSARIAL:
+    if (unit == "updates" or budget <= config.warmup_steps or config.variant not in ADVERSARIAL
+            or config.adversary == "reversal"):
         return budget
-    cycle, offset = divmod(budget - 1, config.p1_steps)  # the last P1 update: cycle, place in it
-    return cycle * (config.p1_steps + config.p2_steps) + offset + 1
+    cycle, offset = divmod(budget - config.warmup_steps - 1, config.p1_steps)  # the last P1 update's cycle, place
+    return config.warmup_steps + cycle * (config.p1_steps + config.p2_steps) + offset + 1
 
 
 def budget_done(updates: int, unit: str, config: StiseNetConfig) -> int:

@@ -27,7 +27,7 @@ from stisenet.model import StiseNet
 from stisenet.run import load_run
 from stisenet.schedule import ScheduledAdversarialOptimizer
 from stisenet.train import load_checkpoint, run_summary, train
-from stisenet.variants import budget_done, p1_updates, phase_at, updates_for_budget
+from stisenet.variants import P1_PHASES, budget_done, p1_updates, phase_at, updates_for_budget
 from test_stisenet_training import log_lines, tiny_config, train_config, trials, weights
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,21 +43,26 @@ def folder_mtimes(folder: Path) -> dict[str, int]:
 
 # budgets --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("variant, p1, p2", [("stisenet", 1, 5), ("no", 2, 3), ("na", 1, 5)])
-def test_budget_counts_follow_the_optimizer_schedule(variant, p1, p2):
-    cfg = tiny_config(variant=variant, p1_steps=p1, p2_steps=p2, modalities=("kin",))
+@pytest.mark.parametrize("variant, p1, p2, warmup, adversary", [
+    ("stisenet", 1, 5, 0, "alternate"), ("no", 2, 3, 0, "alternate"), ("na", 1, 5, 0, "alternate"),
+    ("stisenet", 1, 5, 3, "alternate"), ("stisenet", 1, 5, 2, "reversal")])
+def test_budget_counts_follow_the_optimizer_schedule(variant, p1, p2, warmup, adversary):
+    cfg = tiny_config(variant=variant, p1_steps=p1, p2_steps=p2, modalities=("kin",), warmup_steps=warmup,
+                      adversary=adversary)
     opt = ScheduledAdversarialOptimizer(StiseNet(cfg))
     phases = []
     for opt.n_steps in range(40):
         phases.append(opt.next_phase())
     assert phases == [phase_at(i, cfg) for i in range(40)]
-    assert [p1_updates(n, cfg) for n in range(41)] == [phases[:n].count("p1") for n in range(41)]
+    assert phases[:warmup] == ["warmup"] * warmup and ("joint" in phases) == (adversary == "reversal")
+    assert [p1_updates(n, cfg) for n in range(41)] == [sum(p in P1_PHASES for p in phases[:n]) for n in range(41)]
     for budget in range(12):
         n = updates_for_budget(budget, "p1", cfg)
         assert p1_updates(n, cfg) == budget and (budget == 0 or p1_updates(n - 1, cfg) == budget - 1)  # the fewest
         assert budget_done(n, "p1", cfg) == budget and updates_for_budget(budget, "updates", cfg) == budget
-    # 1:5 -> PpppppPpppppPpppppP (19), 2:3 -> PPpppPP (7)
-    assert updates_for_budget(4, "p1", cfg) == (4 if variant == "na" else {1: 19, 2: 7}[p1])
+    # 1:5 -> PpppppPpppppPpppppP (19), 2:3 -> PPpppPP (7), 3 warm-up then 1:5 -> WWWP (4), reversal: every update
+    expected = 4 if variant == "na" or warmup or adversary == "reversal" else {1: 19, 2: 7}[p1]
+    assert updates_for_budget(4, "p1", cfg) == expected
     with pytest.raises(ValueError, match="budget unit 'epochs'"):
         updates_for_budget(3, "epochs", cfg)
 

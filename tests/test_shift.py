@@ -51,6 +51,14 @@ def test_a_row_for_every_factor_severity_and_model(shifted):
     assert json.loads((out / "shift.json").read_text())["rows"] == result["rows"]
     md = (out / "shift.md").read_text()
     assert all(f"| {f} | {m} |" in md for f in FACTORS for m in MODELS)
+    bite = {r["factor"]: r for r in result["sensitivity"]}  # each factor probed by the NA reading what it changes
+    assert bite["image.noise"]["model"] == "na:vis" and bite["kinematics.noise"]["model"] == "na:kin"
+    for factor, r in bite.items():
+        accs = [next(x["accuracy"] for x in result["rows"] if x["model"] == r["model"] and x["factor"] == factor
+                     and x["severity"] == s) for s in [0, *SEVERITIES]]
+        assert r["accuracy"] == accs and r["drop"] == pytest.approx(accs[0] - accs[-1], abs=0.01)
+        assert r["bites"] == (r["drop"] >= 10.0) and r["monotone"] == all(b <= a for a, b in zip(accs, accs[1:]))
+    assert "Does each factor bite?" in md and "| image.noise | image | na:vis |" in md
     curves = json.loads((out / "curves.json").read_text())["curves"]
     assert [c["title"].split(":")[0] for c in curves] == FACTORS
     assert all(s["x"] == [0, *SEVERITIES] for c in curves for s in c["series"])
@@ -58,6 +66,7 @@ def test_a_row_for_every_factor_severity_and_model(shifted):
 
     section = _section_shift(out)
     assert "Trained on nominal data" in section and all(f">{f}<" in section for f in FACTORS)
+    assert "Does each factor bite?" in section
     for seed in (0, 1):  # every seed trained every model
         runs = json.loads((out / "nominal" / f"seed-{seed}" / "results.json").read_text())["runs"]
         assert sorted(r["model"] for r in runs) == sorted(MODELS)

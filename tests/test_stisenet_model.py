@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from stisenet.config import MODALITIES, StiseNetConfig
-from stisenet.losses import masked_cross_entropy
+from stisenet.config import MODALITIES, RECIPES, StiseNetConfig
+from stisenet.losses import masked_cross_entropy, stisenet_losses
 from stisenet.model import StiseNet
 from stisenet.schedule import ScheduledAdversarialOptimizer
 from stisenet.unet import UNet, mask_to_channel, to_paper_classes
@@ -18,17 +18,23 @@ torch.set_num_threads(1)
 
 B, T, K, E, S = 2, 8, 6, 2, 32
 TERMS = {
-    "stisenet": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_d", "adv_d", "loss_p1", "loss_p2"},
-    "no": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_p1", "loss_p2"},
+    "stisenet": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_d", "adv_d", "loss_task",
+                 "loss_p1", "loss_p2"},
+    "no": {"loss_m", "loss_r", "loss_f1", "loss_f2", "adv_f1", "adv_f2", "loss_task", "loss_p1", "loss_p2"},
     "na": {"loss_m", "loss_p1"},
 }
 MONITORS = {"stisenet": {"acc_d", "ref_f1", "ref_f2"}, "no": {"ref_f1", "ref_f2"}, "na": set()}  # monitor_terms
 
 
-def tiny(**overrides) -> StiseNetConfig:
-    sizes = dict(image_size=S, vis_width=4, vis_depth=2, t_obs=4, kin_dim=K, evt_dim=E, n_vis=6, n_kin=6, n_evt=4,
+def recipe_fields(name: str) -> dict:
+    return dict(RECIPES[name])
+
+
+def tiny(fields: dict | None = None, **overrides) -> StiseNetConfig:
+    """A tiny model, with the paper's adversarial recipe unless ``fields`` or ``overrides`` say otherwise."""
+    sizes = RECIPES["paper"] | dict(image_size=S, vis_width=4, vis_depth=2, t_obs=4, kin_dim=K, evt_dim=E, n_vis=6, n_kin=6, n_evt=4,
                  e1_dim=8, e2_dim=8, m_hidden=8, d_hidden=8, n_classes=3, n_techniques=2)
-    return StiseNetConfig(**(sizes | overrides))
+    return StiseNetConfig(**(sizes | (fields or {}) | overrides))
 
 
 def make_batch(seed: int = 0, vis_channels: int = 4) -> dict[str, torch.Tensor]:
@@ -90,7 +96,7 @@ def test_causal_with_attached_unet():
 
 def test_schedule_updates_one_side_per_batch():
     torch.manual_seed(0)
-    model = StiseNet(tiny())
+    model = StiseNet(tiny(recipe_fields("paper")))
     opt = ScheduledAdversarialOptimizer(model)
     names = {id(p): n for n, p in model.named_parameters()}
     p1 = {names[id(p)] for p in model.p1_parameters()}
@@ -121,6 +127,74 @@ def test_schedule_ratio_is_configurable():
     for opt.n_steps in range(10):
         phases.append(opt.next_phase())
     assert phases == ["p1", "p1", "p2", "p2", "p2"] * 2
+
+
+def test_warm_up_trains_p1_on_its_task_alone_then_the_schedule_starts():
+    import copy
+
+    torch.manual_seed(0)
+    model = StiseNet(tiny(recipe_fields("paper"), warmup_steps=3, p2_steps=2))
+    twin = copy.deepcopy(model)  # the same update by hand: Adam on P1, loss_task = L_M + L_R
+    opt = ScheduledAdversarialOptimizer(model)
+    twin_opt = torch.optim.Adam(twin.p1_parameters(), lr=twin.config.lr)
+    batch, phases = make_batch(), []
+    for i in range(3):
+        before = [p.detach().clone() for p in model.p2_parameters()]
+        torch.manual_seed(i)  # the same dropout draws for both
+        phases.append(opt.step(batch)["phase"])
+        assert all(torch.equal(p, b) for p, b in zip(model.p2_parameters(), before))  # P2 waits
+        torch.manual_seed(i)
+        twin.train()
+        twin.zero_grad(set_to_none=True)
+        terms = stisenet_losses(twin(batch), batch, twin.config)
+        assert terms["loss_task"].item() == pytest.approx(terms["loss_m"].item() + terms["loss_r"].item())
+        terms["loss_task"].backward(inputs=list(twin.p1_parameters()))
+        torch.nn.utils.clip_grad_norm_(list(twin.p1_parameters()), twin.config.grad_clip)
+        twin_opt.step()
+    for p, q in zip(model.parameters(), twin.parameters()):
+        assert torch.allclose(p, q, atol=1e-6)
+    phases += [opt.step(batch)["phase"] for _ in range(6)]
+    assert phases == ["warmup"] * 3 + ["p1", "p2", "p2"] * 2
+
+
+def test_gradient_reversal_trains_both_sides_at_once_and_p1_against_the_adversaries():
+    torch.manual_seed(0)
+    model = StiseNet(tiny(recipe_fields("paper"), adversary="reversal"))
+    opt = ScheduledAdversarialOptimizer(model)
+    batch = make_batch()
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    report = opt.step(batch)
+    assert report["phase"] == "joint" and set(report) == {"phase", "step"} | TERMS["stisenet"] | MONITORS["stisenet"]
+    moved = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    names = {id(p): n for n, p in model.named_parameters()}
+    assert {names[id(p)] for p in model.p2_parameters()} <= moved
+    assert any(names[id(p)].startswith("E.") for p in model.p1_parameters()) and any(n.startswith("E.") for n in moved)
+    # through the reversal layer, the encoder's gradient from D's loss is minus the plain one
+    from stisenet.losses import reverse_gradient
+
+    out = model(batch)
+    for reverse, sign in ((False, 1.0), (True, -1.0)):
+        e1 = out["e1"]
+        d = model.D(reverse_gradient(e1) if reverse else e1)
+        technique = batch["technique"].long().view(-1, 1).expand(d.shape[:2])
+        loss = torch.nn.functional.cross_entropy(d.flatten(0, 1), technique.flatten())
+        (grad,) = torch.autograd.grad(loss, e1, retain_graph=True)
+        if not reverse:
+            plain = grad
+        else:
+            assert torch.allclose(grad, -plain)
+
+
+def test_recipes_expand_under_given_fields_and_the_papers_stays_named():
+    paper = StiseNetConfig.from_dict({"recipe": "paper", "delta": 0.1})
+    assert (paper.p1_steps, paper.p2_steps, paper.warmup_steps, paper.adversary, paper.gamma, paper.delta) == (
+        1, 5, 0, "alternate", 1.0, 0.1)
+    assert StiseNetConfig.from_dict({"recipe": "default"}) == StiseNetConfig()
+    with pytest.raises(ValueError, match=r"StiseNetConfig.recipe is 'fast'; use one of"):
+        StiseNetConfig.from_dict({"recipe": "fast"})
+    for bad, field in (({"warmup_steps": -1}, "warmup_steps"), ({"adversary": "minimax"}, "adversary")):
+        with pytest.raises(ValueError, match=f"StiseNetConfig.{field}"):
+            StiseNetConfig(**bad)
 
 
 # (3) gradients and the frozen UNet --------------------------------------------------------------
@@ -203,7 +277,9 @@ def test_every_modality_subset(causal):
 def test_defaults_are_the_papers():
     cfg = StiseNetConfig()
     assert (cfg.fps, cfg.t_obs, cfg.image_size, cfg.in_channels) == (10, 20, 256, 4)
-    assert (cfg.n_vis, cfg.n_kin, cfg.n_evt, cfg.psi, cfg.p1_steps, cfg.p2_steps) == (40, 40, 4, 0.4, 1, 5)
+    assert (cfg.n_vis, cfg.n_kin, cfg.n_evt, cfg.psi) == (40, 40, 4, 0.4)
+    paper = StiseNetConfig(**RECIPES["paper"])  # the schedule the paper gives (the defaults are our search's)
+    assert (paper.p1_steps, paper.p2_steps, paper.warmup_steps, paper.adversary) == (1, 5, 0, "alternate")
     assert cfg.variant == "stisenet" and cfg.causal and cfg.modalities == MODALITIES
 
 

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from eval.metrics import frame_accuracy
-from stisenet.config import StiseNetConfig
+from stisenet.config import RECIPES, StiseNetConfig
 from stisenet.jigsaws import KINEMATICS_COLUMNS
 from stisenet.run import load_run
 from stisenet.train import TrainConfig, VisualFeatureStiseNet, load_checkpoint, train
@@ -89,9 +89,10 @@ def trials(seeds, **kwargs) -> list[Trial]:
 
 
 def tiny_config(**model_overrides) -> StiseNetConfig:
+    """A tiny model with the paper's adversarial recipe (1:5 alternation), which these tests count on."""
     sizes = dict(t_obs=8, image_size=IMAGE, vis_width=4, vis_depth=2, n_vis=6, n_kin=8, n_evt=4, e1_dim=8, e2_dim=8,
                  m_hidden=8, d_hidden=8, modalities=("kin", "evt"), n_techniques=2, lr=1e-2)
-    return StiseNetConfig(**(sizes | model_overrides))
+    return StiseNetConfig(**(sizes | RECIPES["paper"] | model_overrides))
 
 
 def train_config(**overrides) -> TrainConfig:
