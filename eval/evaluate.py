@@ -349,7 +349,8 @@ def to_markdown(result: dict) -> str:
     if result.get("val_fraction"):
         lines += [f"Validation: {result['val_fraction']:g} of each split's training trials; runs scored with "
                   "their best checkpoint.", ""]
-    columns = ["pooled accuracy", "P1 updates", "updates", "best step", "wall (s)"]
+    training = {"P1 updates": "p1_updates", "updates": "updates", "best step": "best_step", "wall (s)": "wall_s"}
+    columns = ["pooled accuracy", *training]
     for table in result["tables"]:
         lines += [f"## {table['setting']}", ""]
         if table["setting"] == STREAM_TABLE:
@@ -359,8 +360,7 @@ def to_markdown(result: dict) -> str:
                   "|---|" + "---|" * (len(METRICS) + len(columns))]
         for row in table["rows"]:
             cells = [f"{row[m]:.1f} ± {row[m + '_std']:.1f}" for m in METRICS] + [f"{row['accuracy_pooled']:.1f}"]
-            cells += ["—" if row.get(k) is None else f"{row[k]:g}" for k in ("p1_updates", "updates", "best_step",
-                                                                            "wall_s")]  # the columns' order
+            cells += ["—" if row.get(k) is None else f"{row[k]:g}" for k in training.values()]
             lines.append(f"| {row['model']} | " + " | ".join(cells) + " |")
         lines.append("")
         if table.get("per_split"):

@@ -465,18 +465,17 @@ def _probe(levels: list[list[_Rendering]], probe_frames: int, folds: int, seed: 
     def pick(rendering, t: int) -> np.ndarray:
         return np.linspace(0, len(rendering.codes["e1"]) - 1, sizes[t]).round().astype(np.int64)
 
-    picks = [pick(r, t) for t, r in enumerate(levels[0])]
     if n_trials >= 2:
         n_splits = min(folds, n_trials)
-        group_of = [np.full(len(p), t) for t, p in enumerate(picks)]
+        group_of = [np.full(size, t) for t, size in enumerate(sizes)]
         cv = f"GroupKFold over trials, {n_splits} folds"
     else:
-        n_splits = min(folds, len(picks[0]))
+        n_splits = min(folds, sizes[0])
         if n_splits < 2:
             return None
-        group_of = [np.arange(len(picks[0])) * n_splits // len(picks[0])]  # contiguous blocks of the one trial
+        group_of = [np.arange(sizes[0]) * n_splits // sizes[0]]  # contiguous blocks of the one trial
         cv = f"one trial: {n_splits} contiguous blocks of its frames as folds"
-    target = np.concatenate([np.full(len(p), lv) for lv in range(n_levels) for p in picks])
+    target = np.concatenate([np.full(size, lv) for lv in range(n_levels) for size in sizes])
     groups = np.concatenate([g for _ in range(n_levels) for g in group_of])
     out: dict[str, Any] = {"chance": 100.0 / n_levels, "n_samples": int(target.size), "n_levels": n_levels, "cv": cv}
     for code in ("e1", "e2"):

@@ -39,8 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from stisebench.cli import main as stise
+from stisenet.config import RECIPES
 
-PAPER = {"p1_steps": 1, "p2_steps": 5, "gamma": 1.0, "delta": 1.0, "warmup_steps": 0, "adversary": "alternate"}
+PAPER = RECIPES["paper"]
 
 
 def recipes(budget: int) -> list[tuple[str, str, dict]]:
@@ -58,7 +59,7 @@ def recipes(budget: int) -> list[tuple[str, str, dict]]:
 
 
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
-SETTINGS = {"causal": "causal", "non-causal": "non-causal"}
+SETTINGS = ("causal", "non-causal")  # the windowed tables; "causal (stream)" stays in the per-seed results.json
 
 
 def _run(argv: list[str]) -> None:
@@ -107,7 +108,7 @@ def _measure(result: dict, data: Path, folder: Path, model: dict, models: str, s
     for table in per_seed[0]["tables"]:
         setting = table["setting"]
         if setting not in SETTINGS:
-            continue  # the streamed reading stays in the per-seed results.json
+            continue
         rows = [{r["model"]: r for t in res["tables"] if t["setting"] == setting for r in t["rows"]} for res in per_seed]
         splits = [{(s["model"], s["split"]): s["accuracy"] for t in res["tables"] if t["setting"] == setting
                    for s in t["per_split"]} for res in per_seed]

@@ -71,7 +71,7 @@ class ScheduledAdversarialOptimizer:
         if phase in ("p1", "warmup"):
             out = self.model(batch)
             terms = stisenet_losses(out, batch, self.config)
-            loss = terms["loss_p1"] if phase == "p1" else terms.get("loss_task", terms["loss_p1"])
+            loss = terms["loss_p1"] if phase == "p1" else terms["loss_task"]  # warm-up: adversarial variants only
             loss.backward(inputs=self.p1_params)
             params, optimizers = self.p1_params, [self.opt_p1]
         elif phase == "joint":
