@@ -33,8 +33,10 @@ FORMAT_VERSION = 1
 #: draws its normal deviates by inverse transform from 16-bit integers, defocus blurs in 8 bits,
 #: glare centres are drawn on 8-bit luminance, and trajectories slerp through MuJoCo (1e-15 moves).
 #: 0.5.0: kinematic style (motion speed, reach, offset, tremor, grip habits; the surgeon.variation
-#: factor) and gripper angles that go negative when the closed jaws squeeze.
-GENERATOR_VERSION = "0.5.0"
+#: factor) and gripper angles that go negative when the closed jaws squeeze. 0.6.0: stronger
+#: severity levels for 14 factors (the sweeps' levels 1..5 move further from nominal, so that
+#: severity 5 costs a model that reads what the factor changes; random ranges are unchanged).
+GENERATOR_VERSION = "0.6.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.
 SCHEMA: dict[str, dict[str, str]] = {

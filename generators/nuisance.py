@@ -10,26 +10,26 @@ be swept while every other value, and the trajectory, stay bit-identical.
 factor                   kind        unit          nominal  levels 1..5                    random
 =======================  ==========  ============  =======  =============================  ============================
 light.intensity          parametric  x             1        0.75 0.55 0.4 0.28 0.18        logU(0.4, 1.6)
-light.direction          parametric  deg           0        8 16 24 32 40                  U(0, 30)
+light.direction          parametric  deg           0        12 24 36 48 60                 U(0, 30)
 light.color_temperature  parametric  K             6500     5600 4800 4100 3500 3000       U(3000, 8000)
 light.count              parametric  lights        0        1 2 2 3 4                      int U{0..4}
-camera.pose              parametric  mm, deg       0, 0     1,1 2,2 3,3 4.5,4.5 6,6        (U(0, 4), U(0, 4))
-camera.fov               parametric  deg           0        4 8 12 18 25                   U(-10, 20)
-camera.motion            dynamic     mm, deg       0, 0     .25,.25 .5,.5 1,1 1.5,1.5 2,2  (U(0, 1), U(0, 1))
-tissue.color             parametric  deg, 1, 1     0, 0, 0  k*(3.6,.04,-.04), k=1..5       (U(-12, 12), U(-.15, .15) x2)
+camera.pose              parametric  mm, deg       0, 0     2,2 4,4 6,6 9,9 12,12          (U(0, 4), U(0, 4))
+camera.fov               parametric  deg           0        6 12 20 30 40                  U(-10, 20)
+camera.motion            dynamic     mm, deg       0, 0     .5,.5 1,1 2,2 3,3 4,4          (U(0, 1), U(0, 1))
+tissue.color             parametric  deg, 1, 1     0, 0, 0  k*(8,.08,-.08), k=1..5         (U(-12, 12), U(-.15, .15) x2)
 tissue.texture           structural  x             1        1.5 2 2.5 3 4                  U(0.5, 2.5)
-tissue.fat               structural  patches       0        1 2 3 4 6                      int U{0..4}
+tissue.fat               structural  patches       0        2 4 6 9 12                     int U{0..4}
 tissue.blood             structural  1             0        0.35 0.5 0.65 0.8 1            U(0, 0.6)
 instrument.appearance    parametric  1             0        0.2 0.4 0.6 0.8 1              U(0, 1)
 image.haze               image       1             0        0.1 0.2 0.35 0.5 0.65          U(0, 0.3)
-image.glare              image       1             0        0.2 0.4 0.6 0.8 1              U(0, 0.5)
-image.vignette           image       1             0        0.15 0.3 0.45 0.6 0.75         U(0, 0.4)
-image.blur               image       px @ 256      0        0.5 1 2 3 4.5                  U(0, 1.5)
-image.motion_blur        image       px @ 256      0        2 4 6 9 12                     U(0, 4)
-image.noise              image       8-bit levels  0        2 4 8 12 18                    U(0, 6)
-image.jpeg               image       quality       100      70 50 30 18 10                 int U{40..100}
-kinematics.noise         kinematic   mm            0        0.1 0.2 0.5 1 2                U(0, 0.5)
-kinematics.bias          kinematic   mm            0        0.5 1 2 4 8                    U(0, 3)
+image.glare              image       1             0        0.4 0.8 1.2 1.6 2              U(0, 0.5)
+image.vignette           image       1             0        0.2 0.4 0.6 0.8 0.95           U(0, 0.4)
+image.blur               image       px @ 256      0        1 2 4 8 12                     U(0, 1.5)
+image.motion_blur        image       px @ 256      0        4 8 16 24 36                   U(0, 4)
+image.noise              image       8-bit levels  0        6 12 24 40 64                  U(0, 6)
+image.jpeg               image       quality       100      50 30 18 10 5                  int U{40..100}
+kinematics.noise         kinematic   mm            0        0.25 0.5 1 2 4                 U(0, 0.5)
+kinematics.bias          kinematic   mm            0        1 2 4 8 16                     U(0, 3)
 surgeon.variation        style       1             0        0.2 0.4 0.6 0.8 1              U(0, 1)
 =======================  ==========  ============  =======  =============================  ============================
 
@@ -127,7 +127,7 @@ Examples
 >>> flatten(values)["light.intensity"]
 0.55
 >>> sweep_levels("image.jpeg")
-[70, 50, 30, 18, 10]
+[50, 30, 18, 10, 5]
 """
 
 from __future__ import annotations
@@ -599,7 +599,7 @@ def _registry() -> dict[str, Factor]:
         Factor("light.intensity", "parametric", 1.0, (0.75, 0.55, 0.4, 0.28, 0.18), LogUniform(0.4, 1.6),
                ((0.05, 4.0),), "x", "scale of the endoscope light (scope spot light and headlight fill)",
                apply=_light_intensity),
-        Factor("light.direction", "parametric", 0.0, (8.0, 16.0, 24.0, 32.0, 40.0), Uniform(0.0, 30.0),
+        Factor("light.direction", "parametric", 0.0, (12.0, 24.0, 36.0, 48.0, 60.0), Uniform(0.0, 30.0),
                ((0.0, 80.0),), "deg", "tilt of the scope light away from the view axis; azimuth per variant",
                variant=True, apply=_light_direction),
         Factor("light.color_temperature", "parametric", NOMINAL_COLOR_TEMPERATURE,
@@ -608,19 +608,19 @@ def _registry() -> dict[str, Factor]:
         Factor("light.count", "parametric", 0, (1, 2, 2, 3, 4), Integers(0, slots), ((0, slots),), "lights",
                "extra spot lights switched on; their placement per variant", integer=True, variant=True,
                apply=_light_count),
-        Factor("camera.pose", "parametric", (0.0, 0.0), ((1.0, 1.0), (2.0, 2.0), (3.0, 3.0), (4.5, 4.5), (6.0, 6.0)),
+        Factor("camera.pose", "parametric", (0.0, 0.0), ((2.0, 2.0), (4.0, 4.0), (6.0, 6.0), (9.0, 9.0), (12.0, 12.0)),
                vec((Uniform(0.0, 4.0), Uniform(0.0, 4.0))), ((0.0, 20.0), (0.0, 30.0)), "mm, deg",
                "camera offset from the scope tip (translation, rotation); directions per variant",
                components=("translation", "rotation"), variant=True, apply=_camera_pose),
-        Factor("camera.fov", "parametric", 0.0, (4.0, 8.0, 12.0, 18.0, 25.0), Uniform(-10.0, 20.0),
+        Factor("camera.fov", "parametric", 0.0, (6.0, 12.0, 20.0, 30.0, 40.0), Uniform(-10.0, 20.0),
                ((-40.0, 60.0),), "deg", "change of the vertical field of view", apply=_camera_fov),
         Factor("camera.motion", "dynamic", (0.0, 0.0),
-               ((0.25, 0.25), (0.5, 0.5), (1.0, 1.0), (1.5, 1.5), (2.0, 2.0)),
+               ((0.5, 0.5), (1.0, 1.0), (2.0, 2.0), (3.0, 3.0), (4.0, 4.0)),
                vec((Uniform(0.0, 1.0), Uniform(0.0, 1.0))), ((0.0, 10.0), (0.0, 10.0)), "mm, deg",
                "per-axis peak of smooth camera shake and drift relative to the scope (translation, rotation)",
                components=("translation", "rotation"), on_frame=_camera_motion),
         Factor("tissue.color", "parametric", (0.0, 0.0, 0.0),
-               ((3.6, 0.04, -0.04), (7.2, 0.08, -0.08), (10.8, 0.12, -0.12), (14.4, 0.16, -0.16), (18.0, 0.2, -0.2)),
+               ((8.0, 0.08, -0.08), (16.0, 0.16, -0.16), (24.0, 0.24, -0.24), (32.0, 0.32, -0.32), (40.0, 0.4, -0.4)),
                vec((Uniform(-12.0, 12.0), Uniform(-0.15, 0.15), Uniform(-0.15, 0.15))),
                ((-180.0, 180.0), (-1.0, 1.0), (-1.0, 1.0)), "deg, 1, 1",
                "hue, saturation and brightness (HSV value) shift of the tissue base colour",
@@ -628,7 +628,7 @@ def _registry() -> dict[str, Factor]:
         Factor("tissue.texture", "structural", 1.0, (1.5, 2.0, 2.5, 3.0, 4.0), Uniform(0.5, 2.5), ((0.0, 5.0),), "x",
                "mottling and vessel strength of the tissue texture; its pattern per variant",
                variant=True, apply=_tissue_texture),
-        Factor("tissue.fat", "structural", 0, (1, 2, 3, 4, 6), Integers(0, 4), ((0, 12),), "patches",
+        Factor("tissue.fat", "structural", 0, (2, 4, 6, 9, 12), Integers(0, 4), ((0, 12),), "patches",
                "fat patches added to the tissue texture", integer=True, apply=_tissue_fat),
         Factor("tissue.blood", "structural", 0.0, (0.35, 0.5, 0.65, 0.8, 1.0), Uniform(0.0, 0.6), (fl,), "1",
                "blood staining added to the tissue texture (0 none, 1 heavy)", apply=_tissue_blood),
@@ -638,22 +638,22 @@ def _registry() -> dict[str, Factor]:
         # Image corruptions run in this order: scene medium, optics, sensor, encoding.
         Factor("image.haze", "image", 0.0, (0.1, 0.2, 0.35, 0.5, 0.65), Uniform(0.0, 0.3), (fl,), "1",
                "surgical smoke: mean opacity of a smooth grey-white layer", corrupt=corruptions.haze),
-        Factor("image.glare", "image", 0.0, (0.2, 0.4, 0.6, 0.8, 1.0), Uniform(0.0, 0.5), ((0.0, 2.0),), "1",
+        Factor("image.glare", "image", 0.0, (0.4, 0.8, 1.2, 1.6, 2.0), Uniform(0.0, 0.5), ((0.0, 2.0),), "1",
                "specular glare: peak of additive white spots on bright pixels (x 255)", corrupt=corruptions.glare),
-        Factor("image.vignette", "image", 0.0, (0.15, 0.3, 0.45, 0.6, 0.75), Uniform(0.0, 0.4), (fl,), "1",
+        Factor("image.vignette", "image", 0.0, (0.2, 0.4, 0.6, 0.8, 0.95), Uniform(0.0, 0.4), (fl,), "1",
                "radial darkening at the image corners", corrupt=corruptions.vignette),
-        Factor("image.blur", "image", 0.0, (0.5, 1.0, 2.0, 3.0, 4.5), Uniform(0.0, 1.5), ((0.0, 20.0),), "px @ 256",
+        Factor("image.blur", "image", 0.0, (1.0, 2.0, 4.0, 8.0, 12.0), Uniform(0.0, 1.5), ((0.0, 20.0),), "px @ 256",
                "defocus: Gaussian blur sigma", corrupt=corruptions.gaussian_blur),
-        Factor("image.motion_blur", "image", 0.0, (2.0, 4.0, 6.0, 9.0, 12.0), Uniform(0.0, 4.0), ((0.0, 40.0),),
+        Factor("image.motion_blur", "image", 0.0, (4.0, 8.0, 16.0, 24.0, 36.0), Uniform(0.0, 4.0), ((0.0, 40.0),),
                "px @ 256", "linear motion blur length; direction per frame", corrupt=corruptions.motion_blur),
-        Factor("image.noise", "image", 0.0, (2.0, 4.0, 8.0, 12.0, 18.0), Uniform(0.0, 6.0), ((0.0, 64.0),),
+        Factor("image.noise", "image", 0.0, (6.0, 12.0, 24.0, 40.0, 64.0), Uniform(0.0, 6.0), ((0.0, 128.0),),
                "8-bit levels", "sensor noise std at white (read noise + shot noise)", corrupt=corruptions.sensor_noise),
-        Factor("image.jpeg", "image", 100, (70, 50, 30, 18, 10), Integers(40, 100), ((1, 100),), "quality",
+        Factor("image.jpeg", "image", 100, (50, 30, 18, 10, 5), Integers(40, 100), ((1, 100),), "quality",
                "JPEG quality; 100 = off (the frame is not re-encoded)", integer=True, corrupt=corruptions.jpeg),
-        Factor("kinematics.noise", "kinematic", 0.0, (0.1, 0.2, 0.5, 1.0, 2.0), Uniform(0.0, 0.5), ((0.0, 20.0),),
+        Factor("kinematics.noise", "kinematic", 0.0, (0.25, 0.5, 1.0, 2.0, 4.0), Uniform(0.0, 0.5), ((0.0, 20.0),),
                "mm", "white PSM sensor noise: position std (rotation, velocities scaled)",
                corrupt=corruptions.kinematics_noise),
-        Factor("kinematics.bias", "kinematic", 0.0, (0.5, 1.0, 2.0, 4.0, 8.0), Uniform(0.0, 3.0), ((0.0, 50.0),),
+        Factor("kinematics.bias", "kinematic", 0.0, (1.0, 2.0, 4.0, 8.0, 16.0), Uniform(0.0, 3.0), ((0.0, 50.0),),
                "mm", "constant PSM calibration offset: position magnitude (rotation scaled)",
                corrupt=corruptions.kinematics_bias),
         Factor("surgeon.variation", "style", 0.0, (0.2, 0.4, 0.6, 0.8, 1.0), Uniform(0.0, 1.0), ((0.0, 2.0),), "1",

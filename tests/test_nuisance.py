@@ -100,7 +100,7 @@ def test_resolve_is_deterministic_json_and_complete():
         param = [flat[f"{name}.{c}"] for c in f.components] if f.components else flat[name]
         assert f.is_nominal(param) and (f"{name}.variant" in flat) == f.variant
     assert nz.resolve({}, 11) == nominal == nz.resolve({"*": "default"}, 11)
-    assert nz.resolve({"*": {"severity": 2}}, 3)["image.jpeg"] == 50
+    assert nz.resolve({"*": {"severity": 2}}, 3)["image.jpeg"] == 30
 
 
 @pytest.mark.parametrize("name", nz.FACTORS)
@@ -117,7 +117,7 @@ def test_resolve_entries_and_flatten():
     v = nz.resolve({"light.intensity": 0.5, "camera.pose": [2, 1.5, 7], "light.direction": 12,
                     "image.jpeg": 40.0, "tissue.color": (1.0, 0.1, -0.1), "kinematics.bias": {"severity": 5}}, 0)
     assert v["light.intensity"] == 0.5 and v["image.jpeg"] == 40 and isinstance(v["image.jpeg"], int)
-    assert v["camera.pose"] == [2.0, 1.5, 7] and v["kinematics.bias"] == 8.0
+    assert v["camera.pose"] == [2.0, 1.5, 7] and v["kinematics.bias"] == 16.0
     assert v["light.direction"][0] == 12.0 and isinstance(v["light.direction"][1], int)
     flat = nz.flatten(v)
     assert flat["camera.pose.translation"] == 2.0 and flat["camera.pose.variant"] == 7
@@ -158,8 +158,8 @@ def test_bad_seeds_levels_and_frame_indices_are_clear_errors():
         nz.resolve(["image.blur"], 0)
     with pytest.raises(ValueError, match="non-negative integers"):
         nz.resolve(None, -1)
-    with pytest.raises(ValueError, match=r"level 2 of 'image.noise': .* outside its valid range \[0, 64\]"):
-        nz.validate_levels("image.noise", [4.0, 100.0])
+    with pytest.raises(ValueError, match=r"level 2 of 'image.noise': .* outside its valid range \[0, 128\]"):
+        nz.validate_levels("image.noise", [4.0, 200.0])
     with pytest.raises(ValueError, match="non-empty list"):
         nz.validate_levels("image.noise", [])
     with pytest.raises(ValueError, match="unknown nuisance factor"):
