@@ -104,6 +104,31 @@ def training_spec(spec: DatasetSpec, regime: str) -> DatasetSpec:
     return DatasetSpec.from_dict(d)
 
 
+def base_config(spec: DatasetSpec, train: dict | None = None, *, mask_channel: str | None = None,
+                train_vis_trunk: bool = False, budget_unit: str = "p1"):
+    """The :class:`~stisenet.runconfig.TrainConfig` every run of the protocol shares, from a TrainConfig dict.
+
+    As ``stise train`` does for the data: every input the spec records (``vis`` when it has RGB
+    and masks), the data's frame side as ``image_size``; the visual models read the mask channel
+    the U-Net predicts (``mask_channel``, default ``"unet"``) and keep its trunk frozen unless
+    ``train_vis_trunk``. No ``unet_init``: :func:`run_shift` pre-trains one per regime.
+    """
+    from stisenet.plan import default_image_size
+    from stisenet.runconfig import TrainConfig
+
+    d = json.loads(json.dumps(train or {}))  # a deep copy
+    model = d.setdefault("model", {})
+    images = {"rgb", "mask"} <= set(spec.image.modalities)
+    model.setdefault("modalities", ["vis", "kin", "evt"] if images else ["kin", "evt"])
+    if images and "image_size" not in model:
+        model["image_size"] = default_image_size(model, min(spec.image.width, spec.image.height))
+    if mask_channel is not None or "vis" in model["modalities"]:
+        model["mask_channel"] = mask_channel or model.get("mask_channel", "unet")
+    if "vis" in model["modalities"] and not train_vis_trunk:
+        d.setdefault("freeze_vis_trunk", True)
+    return TrainConfig.from_dict(d | {"budget_unit": budget_unit})
+
+
 def default_reference(models: Sequence[str]) -> str:
     """``"na"`` when it is a model, else the first NA model (``"na:kin"`` ...), else the first model."""
     if "na" in models:
@@ -194,28 +219,18 @@ def run_shift(spec: DatasetSpec, out: str | Path, base_config, *, models: Sequen
     from eval.evaluate import evaluate, parse_model, run_name
     from eval.protocols import dataset_split
     from eval.robustness import evaluate_robustness
-    from generators.dataset import write_dataset
-    from generators.sweep import run_sweep
     from stisenet.data import open_dataset
 
     reference = check_shift(models, regimes, severities, seeds, factors, reference, settings)
     out = Path(out)
-    tests = held_out_spec(spec, test_per_combination)
-    train_specs = {r: training_spec(spec, r) for r in regimes}
     reads_images = any("vis" in (parse_model(m)[1] or base_config.model.modalities) for m in models)
-
-    n_factors = len(factors) if factors is not None else "every"
-    _say(progress, f"test sweep: {len(tests.trials.surgeons)} surgeon(s) x {len(tests.trials.techniques)} techniques "
-                   f"x {test_per_combination}, {n_factors} factor(s) x severities {list(severities)}")
     ref_row = _row_name(reference, "causal" if "causal" in settings else settings[0], settings)
-    sweep = run_sweep(tests, out / "test", factors=list(factors) if factors is not None else None,
-                      all_factors=factors is None, severities=list(severities), workers=workers, progress=progress)
+    sweep, data_of = prepare_data(spec, out, regimes=regimes, factors=factors, severities=severities,
+                                  test_per_combination=test_per_combination, workers=workers, progress=progress)
     results: dict[str, list[dict]] = {}
     for regime in regimes:
         folder = out / regime
-        _say(progress, f"{regime}: training data")
-        data = write_dataset(train_specs[regime], folder / "data", workers=workers, progress=progress)
-        trials = list(open_dataset(data))
+        trials = list(open_dataset(data_of[regime]))
         splits = dataset_split(trials)
         config = base_config
         if reads_images and config.unet_init is None:
@@ -239,6 +254,33 @@ def run_shift(spec: DatasetSpec, out: str | Path, base_config, *, models: Sequen
     atomic_write_text(out / "shift.md", to_markdown(result))
     atomic_write_text(out / "curves.json", json.dumps({"curves": curves(result)}, indent=1))
     return result
+
+
+def prepare_data(spec: DatasetSpec, out: str | Path, *, regimes: Sequence[str] = ("nominal",),
+                 factors: Sequence[str] | None = None, severities: Sequence[int] = (1, 2, 3, 4, 5),
+                 test_per_combination: int = 1, workers: int = 1,
+                 progress: bool = True) -> tuple[Path, dict[str, Path]]:
+    """The protocol's data (steps 1 and 2 of the module notes, without the U-Net); rerunning resumes.
+
+    Returns the test sweep's folder (``OUT/test``) and, per regime, its training dataset's folder
+    (``OUT/<regime>/data``).
+    """
+    from generators.dataset import write_dataset
+    from generators.sweep import run_sweep
+
+    out = Path(out)
+    tests = held_out_spec(spec, test_per_combination)
+    n_factors = len(factors) if factors is not None else "every"
+    _say(progress, f"test sweep: {len(tests.trials.surgeons)} surgeon(s) x {len(tests.trials.techniques)} techniques "
+                   f"x {test_per_combination}, {n_factors} factor(s) x severities {list(severities)}")
+    sweep = run_sweep(tests, out / "test", factors=list(factors) if factors is not None else None,
+                      all_factors=factors is None, severities=list(severities), workers=workers, progress=progress)
+    data = {}
+    for regime in regimes:
+        _say(progress, f"{regime}: training data")
+        data[regime] = write_dataset(training_spec(spec, regime), out / regime / "data", workers=workers,
+                                     progress=progress)
+    return sweep, data
 
 
 def _say(progress: bool, text: str) -> None:
@@ -267,13 +309,16 @@ def _unet(trials, config, folder: Path, steps: int, device: str, progress: bool)
 
 
 def _robustness(path: Path, runs: dict, sweep: Path, reference: str, device: str, progress: bool, score) -> dict:
-    """One seed's robustness result, read back when it was made from the same runs."""
+    """One seed's robustness result, read back when it was made from the same runs on the same sweep levels."""
     wanted = {n: str(Path(p).resolve()) for n, p in runs.items()}
+    levels = [lv["dataset"] for lv in json.loads((Path(sweep) / "sweep.json").read_text())["levels"]]
     if path.is_file():
         done = json.loads(path.read_text())
-        if {n: m["run"] for n, m in done.get("models", {}).items()} == wanted and done.get("reference") == reference:
+        if ({n: m["run"] for n, m in done.get("models", {}).items()} == wanted and done.get("reference") == reference
+                and done.get("sweep_levels") == levels):
             return done
     result = score(runs, [sweep], reference=reference, device=device, progress=progress)
+    result["sweep_levels"] = levels
     atomic_write_text(path, json.dumps(result, indent=1))
     return result
 
@@ -426,9 +471,12 @@ def to_markdown(result: dict) -> str:
                   f"costs at least {BITE:g} points.", "",
                   "| factor | kind | probe | " + " | ".join(f"s{s}" for s in sev) + " | drop | monotone | bites |",
                   "|---|---|---|" + "---|" * (len(sev) + 3)]
+        std = {(r["model"], r["factor"], r["severity"]): r["accuracy_std"] for r in result["rows"]
+               if r["regime"] == "nominal"}
         for r in rows:
-            lines.append(f"| {r['factor']} | {r['kind']} | {r['model']} | " + " | ".join(f"{a:.1f}" for a in r["accuracy"])
-                        + f" | {r['drop']:.1f} | {'yes' if r['monotone'] else 'no'} | {'yes' if r['bites'] else 'no'} |")
+            cells = [_pm(a, std.get((r["model"], r["factor"], s))) for s, a in zip(r["severities"], r["accuracy"])]
+            lines.append(f"| {r['factor']} | {r['kind']} | {r['model']} | " + " | ".join(cells)
+                         + f" | {r['drop']:.1f} | {'yes' if r['monotone'] else 'no'} | {'yes' if r['bites'] else 'no'} |")
         lines.append("")
     return "\n".join(lines)
 

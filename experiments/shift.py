@@ -77,6 +77,15 @@ def _figure(merged: dict, target: Path) -> None:
     figure.savefig(target, metadata={"Software": None})
 
 
+def write_results(result: dict, text: str, stem: str) -> None:
+    """experiments/results/<stem>.json (the result), .md (`text`) and .png (the curves); `text` printed."""
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / f"{stem}.md").write_text(text)
+    _figure(result, RESULTS / f"{stem}.png")
+    print(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/shift-exp")
@@ -121,11 +130,7 @@ def main() -> None:
 
     text = to_markdown(dict(merged, seeds=[f"{r}: {s}" for r, s in merged["seeds"].items()]))
     text = text.replace("\n", f"\n\n`{merged['command']}`: {wall / 60:.1f} min on {merged['machine']}.\n", 1)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "shift.json").write_text(json.dumps(merged, indent=1))
-    (RESULTS / "shift.md").write_text(text)
-    _figure(merged, RESULTS / "shift.png")
-    print(text)
+    write_results(merged, text, "shift")
 
 
 if __name__ == "__main__":

@@ -55,10 +55,8 @@ def add_shift(sub) -> None:
 
 
 def _shift(args) -> int:
-    from eval.shift import check_shift, run_shift, held_out_spec
+    from eval.shift import base_config, check_shift, held_out_spec, run_shift
     from generators.spec import load_spec
-    from stisenet.plan import default_image_size
-    from stisenet.train import TrainConfig
 
     if args.config is None and args.preset is None:
         raise CliError("give a spec with --config FILE or --preset (invariance is made for this protocol)")
@@ -78,17 +76,8 @@ def _shift(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     held_out_spec(spec)  # the spec must hold out surgeons
-    d = load_config(args.train_config)
-    model = d.setdefault("model", {})
-    images = {"rgb", "mask"} <= set(spec.image.modalities)
-    model.setdefault("modalities", ["vis", "kin", "evt"] if images else ["kin", "evt"])
-    if images and "image_size" not in model:  # as stise train: the data's frame side
-        model["image_size"] = default_image_size(model, min(spec.image.width, spec.image.height))
-    if args.mask_channel is not None or "vis" in model["modalities"]:
-        model["mask_channel"] = args.mask_channel or model.get("mask_channel", "unet")
-    if "vis" in model["modalities"] and not args.train_vis_trunk:
-        d.setdefault("freeze_vis_trunk", True)
-    base = TrainConfig.from_dict(d | {"budget_unit": args.budget_unit})  # no unet_init: eval.shift pre-trains one
+    base = base_config(spec, load_config(args.train_config), mask_channel=args.mask_channel,
+                       train_vis_trunk=args.train_vis_trunk, budget_unit=args.budget_unit)
     out = Path(args.out)
     write_resolved(out, "shift", {k: v for k, v in vars(args).items() if k != "func"} | {"train": base.to_dict()})
     run_shift(spec, out, base, models=models, regimes=regimes, factors=factors, severities=severities, seeds=seeds,

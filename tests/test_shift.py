@@ -111,6 +111,29 @@ def test_rerunning_a_finished_protocol_trains_nothing(shifted):
     assert [p.stat().st_mtime_ns for p in checkpoints] == stamps
 
 
+def test_a_seeds_scores_are_reused_only_for_the_same_runs_on_the_same_sweep_levels(tmp_path):
+    from eval.shift import _robustness
+
+    sweep = tmp_path / "test"
+    sweep.mkdir()
+    levels = lambda *names: json.dumps({"levels": [{"dataset": n} for n in names]})  # noqa: E731
+    (sweep / "sweep.json").write_text(levels("nominal", "image.noise=s1"))
+    calls = []
+
+    def score(runs, sweeps, **kw):
+        calls.append(list(runs))
+        return {"models": {n: {"run": str(p.resolve())} for n, p in runs.items()}, "reference": kw["reference"]}
+
+    runs = {"na": tmp_path / "na"}
+    path = tmp_path / "shift-robustness.json"
+    for _ in range(2):
+        _robustness(path, runs, sweep, "na", "cpu", False, score)
+    assert len(calls) == 1
+    (sweep / "sweep.json").write_text(levels("nominal", "image.noise=s1", "image.noise=s5"))
+    assert _robustness(path, runs, sweep, "na", "cpu", False, score)["sweep_levels"][-1] == "image.noise=s5"
+    assert len(calls) == 2
+
+
 def test_aggregate_means_and_relative_mce_over_the_factors_where_the_reference_degrades():
     def seed(acc_a, acc_ref, rel):
         levels = lambda a: [{"is_nominal": True, "value": "nominal", "label": "nominal", "scores": {
