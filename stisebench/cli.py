@@ -232,11 +232,12 @@ def _verbs():
     from stisebench.verbs_evaluate import add_evaluate
     from stisebench.verbs_finetune import add_finetune
     from stisebench.verbs_shift import add_shift
+    from stisebench.verbs_suite import add_suite
     from stisebench.verbs_train import add_train
 
     # the pipeline's order (docs/cli.md), then the extra preview
     return (_add_generate, _add_sweep, _add_view, _add_export, add_cluster, add_train, add_finetune,
-            add_evaluate, add_robustness, add_shift, add_report, add_demo, _add_preview)
+            add_evaluate, add_robustness, add_shift, add_suite, add_report, add_demo, _add_preview)
 
 
 def build_parser() -> argparse.ArgumentParser:

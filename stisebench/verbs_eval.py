@@ -232,22 +232,16 @@ def add_robustness(sub) -> None:
 
 def run_robustness(args) -> int:
     """``stise robustness``: see the module notes."""
-    from eval.predictor import call_factory, check_signature, load_factory
     from eval.robustness import evaluate_robustness, plot_accuracy, plot_drift
     from stisenet.data import open_dataset
-    from stisenet.run import load_run
 
     s = _settings(args, ROBUSTNESS_DEFAULTS, "robustness")
     runs, specs, sweeps, names, reference = _robustness_inputs(s)
-    factories = [load_factory(spec) for spec in specs]
-    for spec, factory in zip(specs, factories):
-        check_signature(factory, f"--model {spec!r}")  # before any model is loaded or built
+    factories = check_factories(specs)
     if not s["no_umap"]:  # before hours of scoring, not at the figures
         require("umap", "umap", "for the UMAP figures; --no-umap skips them")
-    device = _device(s["device"])
-    models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
-    models |= {n: call_factory(factory, f"--model {spec!r}")
-               for n, spec, factory in zip(names[len(runs):], specs, factories)}
+    device = torch_device(s["device"])
+    models = load_predictors(runs, specs, factories, names, device)
     result = evaluate_robustness(models, sweeps, reference=reference, split=s["split"],
                                  probe_frames=int(s["probe_frames"]), folds=int(s["folds"]), seed=int(s["seed"]),
                                  batch_size=int(s["batch_size"]), progress=_progress_default(args),
@@ -280,29 +274,55 @@ def run_robustness(args) -> int:
     return 0
 
 
-def _robustness_inputs(s: dict) -> tuple[list[Path], list[str], list[Path], list[str], str | None]:
-    """The run folders, the outside models' specs, the sweep folders, the model names (runs, then
-    outside models) and the reference's name, all checked."""
+def check_factories(specs: list[str]) -> list:
+    """The ``--model MODULE:FACTORY`` factories, loaded and their signatures checked (before any model is built)."""
+    from eval.predictor import check_signature, load_factory
+
+    factories = [load_factory(spec) for spec in specs]
+    for spec, factory in zip(specs, factories):
+        check_signature(factory, f"--model {spec!r}")
+    return factories
+
+
+def load_predictors(runs: list[Path], specs: list[str], factories: list, names: list[str], device) -> dict:
+    """Name -> model: the training runs (loaded), then the outside models (built by their factories)."""
+    from eval.predictor import call_factory
+    from stisenet.run import load_run
+
+    models = {n: load_run(r, device=device) for n, r in zip(names, runs)}
+    return models | {n: call_factory(factory, f"--model {spec!r}")
+                     for n, spec, factory in zip(names[len(runs):], specs, factories)}
+
+
+def model_inputs(s: dict) -> tuple[list[Path], list[str], list[str]]:
+    """The ``--runs`` folders, the ``--model`` specs and the model names (runs, then outside models), checked."""
     from eval.predictor import spec_name, unique_names
 
     runs = [Path(r) for r in (parse_list(s["runs"], str) if isinstance(s["runs"], str) else s["runs"] or [])]
     given = [s["model"]] if isinstance(s["model"], str) else s["model"] or []
     specs = [spec for item in given for spec in parse_list(item, str)]
-    sweeps = [Path(x) for x in (parse_list(s["sweep"], str) if isinstance(s["sweep"], str) else s["sweep"] or [])]
     if not runs and not specs:
         raise CliError("give the trained runs with --runs RUN1,RUN2,... and/or outside models with "
                        "--model MODULE:FACTORY")
+    for run in runs:
+        if not (run / "config.json").is_file():
+            raise CliError(f"--runs: {run} is not a training run (no config.json)")
+    names = unique_names([run.resolve().name or "run" for run in runs] + [spec_name(spec) for spec in specs])
+    return runs, specs, names
+
+
+def _robustness_inputs(s: dict) -> tuple[list[Path], list[str], list[Path], list[str], str | None]:
+    """The run folders, the outside models' specs, the sweep folders, the model names (runs, then
+    outside models) and the reference's name, all checked."""
+    runs, specs, names = model_inputs(s)
+    sweeps = [Path(x) for x in (parse_list(s["sweep"], str) if isinstance(s["sweep"], str) else s["sweep"] or [])]
     if not sweeps:
         raise CliError("give a sweep folder with --sweep DIR (make one with `stise sweep`)")
     if not s["out"]:
         raise CliError("give an output folder with --out DIR")
-    for run in runs:
-        if not (run / "config.json").is_file():
-            raise CliError(f"--runs: {run} is not a training run (no config.json)")
     for sweep in sweeps:
         if not (sweep / "sweep.json").is_file():
             raise CliError(f"--sweep: {sweep} is not a sweep (no sweep.json); make one with `stise sweep`")
-    names = unique_names([run.resolve().name or "run" for run in runs] + [spec_name(spec) for spec in specs])
     reference = s["reference"]
     if reference is not None:
         by_path = {str(r.resolve()): n for r, n in zip(runs, names)}
@@ -343,7 +363,7 @@ def _num(value, digits: int = 1) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
-def _device(name: str):
+def torch_device(name: str):
     import torch
 
     try:
