@@ -123,7 +123,7 @@ _TINY_MODEL = {"image_size": 32, "vis_width": 4, "vis_depth": 2, "vis_grid": 2, 
                "e1_dim": 6, "e2_dim": 6, "m_hidden": 6, "d_hidden": 6}
 #: The suites this project defines.
 SUITES: dict[str, SuiteDef] = {
-    "stisebench-c": SuiteDef("stisebench-c", "invariance"),
+    "stisebench-c": SuiteDef("stisebench-c", "invariance", reference_seeds=(0,)),
     "tiny": SuiteDef("tiny", "tiny", {"trials": {"techniques": ["left_to_right", "right_to_left"],
                                                  "surgeons": ["surgeon_a", "surgeon_b", "surgeon_c"],
                                                  "duration_scale": 0.15},

@@ -46,44 +46,62 @@ def _timed(argv: list[str], stamp: Path) -> float:
     return wall
 
 
+STEPS = ("build", "reference", "train", "score")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/suite-exp")
+    ap.add_argument("--suite", help="the suite's folder (default OUT/suite)")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--steps", default=",".join(STEPS), help=f"the steps to run now, of {','.join(STEPS)} "
+                                                             "(each resumes; the table needs them all done)")
     ap.add_argument("--ship-reference", action="store_true", help="copy the suite's reference.json to eval/suites/")
     args = ap.parse_args()
     out = Path(args.out)
-    suite, models = out / "suite", out / "models"
+    suite = Path(args.suite) if args.suite else out / "suite"
+    models = out / "models"
+    steps = [s for s in args.steps.split(",") if s]
+    if set(steps) - set(STEPS):
+        raise SystemExit(f"--steps {args.steps}: use some of {','.join(STEPS)}")
     out.mkdir(parents=True, exist_ok=True)
-    walls = {"build": _timed(["suite", "build", "--name", "stisebench-c", "--out", str(suite), "--workers",
-                              str(args.workers), "--no-progress"], out / "build.wall.json")}
-    if not (suite / "reference.json").is_file() or (out / "reference.wall.json").is_file():
+    seeds = [int(s) for s in args.seeds.split(",")]
+    walls = {}
+    if "build" in steps:
+        walls["build"] = _timed(["suite", "build", "--name", "stisebench-c", "--out", str(suite), "--workers",
+                                 str(args.workers), "--no-progress"], out / "build.wall.json")
+    if "reference" in steps and (not (suite / "reference.json").is_file() or (out / "reference.wall.json").is_file()):
         walls["reference"] = _timed(["suite", "reference", "--suite", str(suite), "--no-progress"],
                                     out / "reference.wall.json")
-    manifest = json.loads((suite / "suite.json").read_text())
     if args.ship_reference:
         from eval.suite import SHIPPED
 
+        manifest = json.loads((suite / "suite.json").read_text())
         SHIPPED.mkdir(exist_ok=True)
         shutil.copyfile(suite / "reference.json", SHIPPED / f"{manifest['name']}-{manifest['version']}.reference.json")
-    for name in ("nominal/data", "nominal/unet"):  # the suite's training split and U-Net, read in place
-        link = models / name
-        if not link.exists():
-            link.parent.mkdir(parents=True, exist_ok=True)
-            link.symlink_to((suite / name).resolve())
-    seeds = [int(s) for s in args.seeds.split(",")]
-    walls["train"] = _timed(["shift", "--preset", "invariance", "--models", ",".join(MODELS), "--seeds", args.seeds,
-                             "--max-steps", str(args.max_steps), "--out", str(models), "--no-progress",
-                             "--factors", "light.intensity", "--severities", "1"], out / "train.wall.json")
+    if "train" in steps:
+        for name in ("nominal/data", "nominal/unet"):  # the suite's training split and U-Net, read in place
+            link = models / name
+            if not link.exists():
+                link.parent.mkdir(parents=True, exist_ok=True)
+                link.symlink_to((suite / name).resolve())
+        walls["train"] = _timed(["shift", "--preset", "invariance", "--models", ",".join(MODELS), "--seeds",
+                                 args.seeds, "--max-steps", str(args.max_steps), "--out", str(models), "--no-progress",
+                                 "--factors", "light.intensity", "--severities", "1"], out / "train.wall.json")
     boards = []
-    for seed in seeds:
+    for seed in seeds if "score" in steps else []:
         runs = [str(models / "nominal" / f"seed-{seed}" / "runs" / "split-test" / f"{m}-causal") for m in MODELS]
         board_dir = out / f"scores-seed-{seed}"
         walls[f"score-{seed}"] = _timed(["suite", "score", "--suite", str(suite), "--runs", ",".join(runs), "--out",
                                          str(board_dir), "--no-progress"], out / f"score-{seed}.wall.json")
         boards.append(json.loads((board_dir / "leaderboard.json").read_text()))
+    if len(boards) != len(seeds) or not all((out / f"{s}.wall.json").is_file() for s in ("build", "train")):
+        print(f"steps {steps} done; the table needs every step")
+        return
+    walls = {p.name.split(".")[0]: json.loads(p.read_text())["wall_s"] for p in sorted(out.glob("*.wall.json"))}
+    manifest = json.loads((suite / "suite.json").read_text())
     rows = []
     for m in MODELS:
         name = f"{m}-causal"
