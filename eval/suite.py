@@ -215,7 +215,7 @@ def _sizes(sweep: Path, train: Path) -> dict[str, Any]:
     levels = json.loads((sweep / "sweep.json").read_text())["levels"]
     episodes, frames = count(sweep / levels[0]["dataset"])
     train_episodes, train_frames = count(train)
-    size = sum(f.stat().st_size for f in sweep.parent.rglob("*") if f.is_file())
+    size = sum(f.stat().st_size for folder in (sweep, train) for f in folder.rglob("*") if f.is_file())
     return {"test_datasets": len(levels), "test_episodes_per_dataset": episodes, "test_frames_per_dataset": frames,
             "train_episodes": train_episodes, "train_frames": train_frames, "bytes": size}
 
