@@ -9,6 +9,7 @@ import pytest
 
 from eval.evaluate import run_name
 from eval.suite import SUITES, SuiteError, build_suite, make_reference, read_suite, score_suite, suite_version
+from generators.nuisance import FACTORS
 from stisebench.cli import main
 from stisenet.run import load_run
 
@@ -123,3 +124,31 @@ def test_the_version_changes_with_the_generator(monkeypatch):
     before = suite_version(SUITES["stisebench-c"])
     monkeypatch.setattr(fmt, "GENERATOR_VERSION", "9.9.9")
     assert suite_version(SUITES["stisebench-c"]) == f"{REVISION}-9.9.9" != before
+
+
+def test_a_build_takes_the_reference_this_project_ships_for_its_version(suite, tmp_path, monkeypatch):
+    import eval.suite as es
+
+    folder, reference = suite
+    shipped = tmp_path / "suites"
+    shipped.mkdir()
+    (shipped / f"tiny-{suite_version(SUITES['tiny'])}.reference.json").write_text(json.dumps(reference))
+    monkeypatch.setattr(es, "SHIPPED", shipped)
+    kept = (folder / "reference.json").read_text()
+    (folder / "reference.json").unlink()
+    try:
+        build_suite("tiny", folder, progress=False)
+        assert json.loads((folder / "reference.json").read_text()) == reference
+    finally:
+        (folder / "reference.json").write_text(kept)
+
+
+def test_the_shipped_references_match_their_suites():
+    from eval.suite import SHIPPED
+
+    for path in SHIPPED.glob("*.reference.json"):
+        ref = json.loads(path.read_text())
+        assert path.name == f"{ref['suite']}-{ref['version']}.reference.json"
+        factors = SUITES[ref["suite"]].factors or list(FACTORS)
+        assert set(ref["errors"]) == set(factors)
+        assert all(set(e) == {"0", *map(str, SUITES[ref["suite"]].severities)} for e in ref["errors"].values())
