@@ -119,12 +119,12 @@ def main() -> None:
              "machine": f"{os.cpu_count()} CPU cores", "max_steps": args.max_steps, "seeds": seeds, "rows": rows}
 
     def pm(v, s, d):
-        return "—" if v is None else f"{v:.{d}f} ± {s:.{d}f}"
+        return "—" if v is None else f"{v:.{d}f}" + (f" ± {s:.{d}f}" if len(seeds) > 1 else "")
 
     minutes = ", ".join(f"{k} {v / 60:.1f} min" for k, v in walls.items())
     lines = [f"# {manifest['name']} {manifest['version']}: reference rows", "", f"`{command}`: {minutes} on "
              f"{table['machine']}.", "", f"Reference: {table['reference']}. Models trained on the suite's training "
-             f"split, causal, {args.max_steps} P1 updates each, seeds {seeds}; mean ± std over seeds.", "",
+             f"split, causal, {args.max_steps} P1 updates each, seeds {seeds}" + ("; mean ± std over seeds." if len(seeds) > 1 else "."), "",
              "| model | clean accuracy | perturbed accuracy | mCE | relative mCE |", "|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['model']} | {pm(r['clean'], r['clean_std'], 1)} | {pm(r['perturbed'], r['perturbed_std'], 1)}"
