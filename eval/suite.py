@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,7 +59,8 @@ from typing import Any
 from generators.fileio import atomic_write_text
 
 __all__ = ["REVISION", "SUITES", "SuiteDef", "SuiteError", "build_suite", "leaderboard", "leaderboard_markdown",
-           "make_reference", "read_reference", "read_suite", "score_suite", "suite_version"]
+           "make_reference", "read_reference", "read_suite", "score_suite", "suite_version",
+           "write_leaderboard"]
 
 #: Bumped whenever a suite's definition (spec, episodes, factors, severities, reference recipe) changes.
 REVISION = 1
