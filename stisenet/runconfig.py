@@ -81,6 +81,13 @@ class TrainConfig:
     kin_center : {"none", "causal"}
         ``"causal"``: every kinematic feature minus its running mean over the trial so far, before
         the z-score (:func:`stisenet.windows.causal_center`); removes per-trial offsets, stays causal.
+    kin_noise, kin_scale, kin_offset : float
+        Training-time augmentation of the normalised kinematic features (z units; 0 disables each;
+        :func:`stisenet.train.augment_kinematics`): per frame and feature, added Gaussian noise of
+        std ``kin_noise``; per training window and feature, a gain ``1 + kin_scale * N(0, 1)`` and
+        an offset of std ``kin_offset``. Drawn from a generator seeded by the run seed, the rank
+        and the update index, so a resumed run draws what the uninterrupted one would. Validation
+        and inference read the data unchanged.
     technique_clusters : dict of str to int, optional
         Technique label source: trial id -> cluster id (the clustering output). None: labels
         from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
@@ -116,6 +123,9 @@ class TrainConfig:
     num_workers: int = 0
     kin_source: str = "psm"
     kin_center: str = "none"
+    kin_noise: float = 0.0
+    kin_scale: float = 0.0
+    kin_offset: float = 0.0
     technique_clusters: dict[str, int] | None = None
     freeze_vis_trunk: bool = False
     unet_init: str | None = None
@@ -151,6 +161,11 @@ class TrainConfig:
             _fail("kin_source", f"is {self.kin_source!r}", f"use one of {KIN_SOURCES}")
         if self.kin_center not in KIN_CENTERS:
             _fail("kin_center", f"is {self.kin_center!r}", f"use one of {KIN_CENTERS}")
+        for name in ("kin_noise", "kin_scale", "kin_offset"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < 10):
+                _fail(name, f"is {value!r}", "use a standard deviation in z units, >= 0 and < 10 (0 disables it)")
+            setattr(self, name, float(value))
         if self.technique_clusters is not None:
             clusters = self.technique_clusters
             if not isinstance(clusters, Mapping) or not all(

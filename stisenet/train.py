@@ -66,6 +66,11 @@ mask that every loss term honours. Each window starts from the zero state (trunc
 a streamed trial does at its first frame. Without it nothing changes: ``t_obs`` windows, shorter
 trials dropped, the default collation.
 
+Kinematic augmentation. ``kin_noise``, ``kin_scale`` and ``kin_offset`` (TrainConfig) perturb the
+normalised kinematics of every training batch (:func:`augment_kinematics`), from a generator
+seeded by the run seed, the rank and the update index: no draw from the global RNG, and a resumed
+run draws what the uninterrupted one would.
+
 Frozen visual trunk. With ``freeze_vis_trunk`` the visual trunk keeps its initial weights (from
 ``unet_init`` when given, as in the paper); its per-frame features are computed once
 (:func:`stisenet.windows.compute_visual_features`) and the visual LSTM trains on them, which makes
@@ -108,7 +113,7 @@ from stisenet.windows import WindowDataset, compute_visual_features, pad_windows
 
 __all__ = ["BEST_CHECKPOINT", "CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "OPERATIONAL_FIELDS",
            "VAL_LOG_FILE", "TrainConfig", "VisualFeatureStiseNet", "build_model", "load_checkpoint", "run_summary",
-           "train"]
+           "augment_kinematics", "train"]
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
@@ -441,6 +446,7 @@ class _Trainer:
                 tqdm(total=total, initial=self.optimizer.n_steps, desc="train", unit="step", dynamic_ncols=True,
                      disable=not (self.progress and main)) as bar:
             for epoch, batch in self._batches(total):
+                batch = self._augment(batch, self.optimizer.n_steps)
                 report = _nan_to_none(self.group.mean(self.optimizer.step(_to_device(batch, self.device))))
                 step = self.optimizer.n_steps  # updates done
                 bar.update(1)
@@ -457,6 +463,16 @@ class _Trainer:
                 if self.stopping.stopped:
                     break
         return self.model
+
+    def _augment(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        """The batch of update ``step`` with its kinematics augmented (TrainConfig ``kin_noise`` ...)."""
+        cfg = self.config
+        if "kin" not in batch or not (cfg.kin_noise or cfg.kin_scale or cfg.kin_offset):
+            return batch
+        digest = hashlib.sha256(f"stisenet.augment:{cfg.seed}:{self.group.rank}:{step}".encode()).digest()
+        generator = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") % 2**63)
+        return {**batch, "kin": augment_kinematics(batch["kin"], noise=cfg.kin_noise, scale=cfg.kin_scale,
+                                                   offset=cfg.kin_offset, generator=generator)}
 
     def _validation_due(self, step: int) -> bool:
         """Whether ``step`` updates done end a validation period (``val_every``, in the budget unit)."""
@@ -582,6 +598,45 @@ class _Trainer:
         """Rank 0: best.pt := last.pt, atomically."""
         folder = self.out / CHECKPOINT_DIR
         atomic_write(folder / BEST_CHECKPOINT, lambda tmp: shutil.copyfile(folder / LAST_CHECKPOINT, tmp))
+
+
+def augment_kinematics(kin: torch.Tensor, *, noise: float, scale: float, offset: float,
+                       generator: torch.Generator) -> torch.Tensor:
+    """Perturb a batch of normalised kinematic windows: per-window gain and offset, per-frame noise.
+
+    ``out = kin * (1 + scale * g) + offset * o + noise * n`` with ``g``, ``o`` of shape (B, 1, K)
+    (one draw per window and feature) and ``n`` of shape (B, T, K), all standard normal from
+    ``generator``. The gain and offset imitate a trial whose feature sits at another level or
+    spread (another surgeon, another calibration); the noise, sensor jitter.
+
+    Parameters
+    ----------
+    kin : Tensor
+        (B, T, K) kinematic features, z-scored.
+    noise, scale, offset : float
+        Standard deviations, in z units; 0 leaves that part out.
+    generator : torch.Generator
+        The only source of randomness.
+
+    Returns
+    -------
+    Tensor
+        (B, T, K), a new tensor; ``kin`` itself is unchanged.
+
+    Examples
+    --------
+    >>> kin = torch.zeros(2, 5, 3)
+    >>> out = augment_kinematics(kin, noise=0.0, scale=0.5, offset=1.0, generator=torch.Generator().manual_seed(0))
+    >>> out.shape, bool((out[:, :1] == out).all())  # no per-frame noise: one offset per window and feature
+    (torch.Size([2, 5, 3]), True)
+    >>> torch.equal(augment_kinematics(kin, noise=0, scale=0, offset=0, generator=torch.Generator()), kin)
+    True
+    """
+    B, T, K = kin.shape
+    g = torch.randn(B, 1, K, generator=generator, dtype=kin.dtype)  # (B, 1, K) gain draws
+    o = torch.randn(B, 1, K, generator=generator, dtype=kin.dtype)  # (B, 1, K) offset draws
+    n = torch.randn(B, T, K, generator=generator, dtype=kin.dtype)  # (B, T, K) per-frame noise
+    return kin * (1 + scale * g) + offset * o + noise * n
 
 
 def _every(step: int, period: int) -> bool:
