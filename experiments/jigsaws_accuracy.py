@@ -24,13 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-
-from stisebench.cli import main as stise
 
 #: The JIGSAWS Suturing folder read when --jigsaws is not given.
 DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
@@ -42,6 +42,10 @@ STEPS: list[tuple[str, str, dict]] = [
     ("paper", "the paper's windows: 2 s (t_obs 20) per frame, both PSMs (26 features), dataset z-score", {}),
     ("all-arms", "every manipulator block: MTMs and PSMs (52 features)", {"kin_source": "all"}),
     ("causal-centre", "each feature minus its running mean over the trial so far", {"kin_center": "causal"}),
+    ("wide-kin", "NA's kinematic extractor as wide as the baselines (n_kin 40 -> 64 units; the LSTM and TCN have 64)",
+     {"model": {"n_kin": 64}}),
+    ("augment", "training kinematics perturbed: per-window gain and offset and per-frame noise, each std 0.2 "
+     "(z units)", {"kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2}),
 ]
 #: Scored at every step / only at the last one.
 MODELS = ("na", "lstm", "tcn")
@@ -49,8 +53,18 @@ FINAL_MODELS = ("na", "stisenet", "lstm", "tcn")
 METRICS = ("accuracy", "accuracy_pooled", "edit", "f1@10", "f1@25", "f1@50")
 
 
+def _merge(config: dict, delta: dict) -> dict:
+    """The recipe so far with a step's fields added (its ``model`` fields merged into the recipe's)."""
+    merged = {**config, **delta}
+    if "model" in config and "model" in delta:
+        merged["model"] = {**config["model"], **delta["model"]}
+    return merged
+
+
 def _evaluate(uri: str, out: Path, config: dict, models, settings, steps: int, seed: int) -> tuple[dict, float]:
-    """One ``stise evaluate`` (resumed when done before) and its wall time (s), kept from the call that finished it."""
+    """One ``stise evaluate`` (resumed when done before) and its wall time (s), kept from the call that finished it.
+
+    It runs as its own process (``python -m stisebench.cli``), so that seeds can run side by side."""
     out.parent.mkdir(parents=True, exist_ok=True)
     timing = out.parent / f"{out.name}.wall.json"
     cfg = out.parent / f"{out.name}.config.json"
@@ -61,13 +75,25 @@ def _evaluate(uri: str, out: Path, config: dict, models, settings, steps: int, s
     print("$ stise " + " ".join(cmd), flush=True)
     finished_before = (out / "results.json").exists() and timing.exists()
     start = time.perf_counter()
-    if stise(cmd) != 0:
-        raise SystemExit(f"failed: stise {' '.join(cmd)}")
+    log = out.parent / f"{out.name}.log"
+    with open(log, "a") as f:
+        if subprocess.run([sys.executable, "-m", "stisebench.cli", *cmd], stdout=f, stderr=subprocess.STDOUT).returncode:
+            raise SystemExit(f"failed: stise {' '.join(cmd)} (log: {log})")
     wall = json.loads(timing.read_text())["wall_s"] if timing.exists() else 0.0
     if not finished_before:  # every call that trained adds its share (a killed call's share is lost)
         wall += time.perf_counter() - start
         timing.write_text(json.dumps({"wall_s": round(wall, 1)}))
     return json.loads((out / "results.json").read_text()), wall
+
+
+def _evaluate_seeds(uri: str, folder: Path, config: dict, models, steps: int, seeds, workers: int,
+                    result: dict) -> list[dict]:
+    """:func:`_evaluate` for every seed, ``workers`` at a time; adds their wall times to ``result``."""
+    with ThreadPoolExecutor(workers) as pool:
+        done = list(pool.map(lambda seed: _evaluate(uri, folder / f"seed-{seed}", config, models, ("causal",),
+                                                    steps, seed), seeds))
+    result["wall_s"] += sum(wall for _, wall in done)
+    return [res for res, _ in done]
 
 
 def _summary(results: list[dict]) -> dict:
@@ -89,7 +115,8 @@ def _markdown(result: dict) -> str:
              f"Leave-one-user-out, {result['max_steps']} predictor updates per run, seeds {result['seeds']}; "
              "mean ± std over seeds of the split mean (per test trial, then over trials, then over splits); "
              "pooled: correct / labelled frames over every split's test trials. "
-             f"Wall time {result['wall_s'] / 60:.1f} min on {result['machine']}.", ""]
+             f"Wall time {result['wall_s'] / 60:.1f} min, summed over the evaluations ({result.get('workers', 1)} "
+             f"side by side), on {result['machine']}.", ""]
     def table(summary):
         rows = []
         for setting, by_model in summary.items():
@@ -116,6 +143,7 @@ def main() -> None:
     ap.add_argument("--out", default="runs/jigsaws-accuracy")
     ap.add_argument("--max-steps", type=int, default=600, help="predictor updates of every run")
     ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--workers", type=int, default=1, help="seeds evaluated side by side (one process each)")
     ap.add_argument("--only", default=None, help="comma-separated step names to run (default every step)")
     args = ap.parse_args()
     if not Path(args.jigsaws, "kinematics").is_dir():
@@ -125,20 +153,15 @@ def main() -> None:
     out, uri, seeds = Path(args.out), f"jigsaws:{args.jigsaws}", [int(s) for s in args.seeds.split(",")]
     chosen = set(args.only.split(",")) if args.only else {name for name, *_ in STEPS}
     config: dict = {}
-    result = {"users": [], "max_steps": args.max_steps, "seeds": seeds, "steps": [], "wall_s": 0.0,
+    result = {"users": [], "max_steps": args.max_steps, "seeds": seeds, "steps": [], "wall_s": 0.0, "workers": args.workers,
               "machine": f"{os.cpu_count()} CPU cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
               "command": "python experiments/jigsaws_accuracy.py " + " ".join(sys.argv[1:])}
     best, best_step = -1.0, None
     for name, change, delta in STEPS:
-        step_config = {**config, **delta}
+        step_config = _merge(config, delta)
         if name not in chosen:
             continue
-        runs = []
-        for seed in seeds:
-            res, wall = _evaluate(uri, out / name / f"seed-{seed}", step_config, MODELS, ("causal",),
-                                  args.max_steps, seed)
-            runs.append(res)
-            result["wall_s"] += wall
+        runs = _evaluate_seeds(uri, out / name, step_config, MODELS, args.max_steps, seeds, args.workers, result)
         result["users"] = [s.split("=")[-1] for s in runs[0]["splits"]]
         summary = _summary(runs)
         kept = summary["causal"]["na"]["accuracy"][0] > best
@@ -147,12 +170,7 @@ def main() -> None:
         result["steps"].append({"name": name, "change": change, "config": step_config, "kept": kept,
                                 "summary": summary})
     if best_step is not None:  # the recipe: StiseNet too (the kept step's runs are reused)
-        runs = []
-        for seed in seeds:
-            res, wall = _evaluate(uri, out / best_step / f"seed-{seed}", config, FINAL_MODELS,
-                                  ("causal",), args.max_steps, seed)
-            runs.append(res)
-            result["wall_s"] += wall
+        runs = _evaluate_seeds(uri, out / best_step, config, FINAL_MODELS, args.max_steps, seeds, args.workers, result)
         result["recipe"] = {"step": best_step, "config": config, "summary": _summary(runs)}
     text = _markdown(result)
     out.mkdir(parents=True, exist_ok=True)
