@@ -21,12 +21,17 @@ the data order and the sim dataset's pretraining run):
 
 ``--jigsaws`` defaults to ``$STISE_JIGSAWS_SAMPLE/Suturing``, else ``data/jigsaws-sample/Suturing``.
 Writes OUT/results.{json,md}, OUT/curves.json (drawn by ``stise report OUT``) and OUT/data_efficiency.png,
-and copies them to experiments/results/sim2real_jigsaws.* . Every run resumes when the script is rerun.
+and copies them to experiments/results/sim2real_jigsaws.* . Every run resumes when the script is rerun;
+OUT/setup.json keeps the recipe and budgets, and a rerun with others into the same OUT is refused.
+Seeds can run side by side: ``--only-seeds 0`` and ``--only-seeds 1,2`` in two calls, then one call
+without it, which reads their runs and writes the results.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import os
 import sys
@@ -44,14 +49,18 @@ from stisenet.run import load_run
 from stisenet.runconfig import TrainConfig
 from stisenet.train import train
 
-#: The simulated kinematics pretrained on: experiments/kinematics_gap.py's dataset (one trial per
-#: technique x surgeon, per-trial style variation), so ``--sim runs/kinematics_gap/sim`` reuses it.
-SIM_SPEC = {"name": "kinematics_gap", "seed": 11,
-            "trials": {"per_combination": 1, "n_throws": 2, "duration_scale": 1.0},
+#: The simulated kinematics pretrained on: experiments/kinematics_gap.py's spec (sensor noise and the
+#: per-trial style variation drawn at random) with three trials per technique x surgeon (45) instead
+#: of one (``--sim runs/kinematics_gap/sim`` pretrains on that 15-trial dataset instead).
+SIM_SPEC = {"name": "sim2real", "seed": 11,
+            "trials": {"per_combination": 3, "n_throws": 2, "duration_scale": 1.0},
             "image": {"modalities": []}, "nuisance": {"kinematics.noise": "random", "surgeon.variation": "random"},
             "splits": {"by": "random", "val": 0.1, "test": 0.0}}
-#: The training recipe of every run (TrainConfig fields; experiments/results/jigsaws_accuracy.md).
-RECIPE = {"kin_center": "causal"}
+#: The training recipe of every run, pretraining included (TrainConfig fields; the steps of
+#: experiments/results/jigsaws_accuracy.md that apply to the PSM-only inputs the simulator also records:
+#: causal centring and the kinematic augmentation, whose per-window gain and offset also stand for
+#: the workspace and scale differences between simulated and real trials).
+RECIPE = {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2, "model": {}}
 SIZES = (1, 2, 4, 8, "all")
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
@@ -61,8 +70,8 @@ DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
 
 
 def _config(seed: int, **fields) -> TrainConfig:
-    model = StiseNetConfig(variant="na", modalities=("kin",), causal=True)
-    return TrainConfig(model=model, seed=seed, **RECIPE, **fields)
+    model = StiseNetConfig.from_dict({"variant": "na", "modalities": ["kin"], "causal": True, **RECIPE["model"]})
+    return TrainConfig(**{**RECIPE, "model": model, "seed": seed, **fields})
 
 
 def _run(out: Path, trials, test, steps: int, seed: int, pretrained: Path | None) -> dict:
@@ -103,7 +112,7 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
     users = sorted({t.meta["surgeon"] for t in trials})
     curve: dict = {"scratch": {}, "sim-pretrained": {}}
     by_users: dict = {"scratch": {}, "sim-pretrained": {}}
-    for seed in range(args.seeds):
+    for seed in _seeds(args):
         pre = _pretrain(out, sim_trials, args.pretrain_steps, seed)
         for name, start in (("scratch", None), ("sim-pretrained", pre)):
             for size in SIZES:
@@ -124,6 +133,21 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
     return {"users": users, "curve": _summarise(curve), "by_users": _summarise(by_users)}
 
 
+@contextlib.contextmanager
+def _locked(path: Path):
+    """An exclusive lock on ``path``.lock for the block (calls running side by side share ``path``)."""
+    with open(path.with_suffix(".lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
+def _seeds(args) -> list[int]:
+    """The seeds this call trains: ``--only-seeds`` where given, else 0 .. ``--seeds`` - 1."""
+    if args.only_seeds is None:
+        return list(range(args.seeds))
+    return [int(s) for s in args.only_seeds.split(",")]
+
+
 def _summarise(cells: dict) -> dict:
     """model -> key -> metric -> [mean, std] over seeds."""
     return {n: {k: {m: _mean_std([s[m] for s in v]) for m in METRICS} for k, v in d.items()} for n, d in cells.items()}
@@ -135,7 +159,7 @@ def _markdown(res: dict) -> str:
              f"Kinematics-only NA, causal, both PSMs, recipe `{json.dumps(res['recipe'])}`; {res['steps']} updates on "
              f"real data per run (the same from scratch and when fine-tuning); pretraining {res['pretrain_steps']} "
              f"updates on {res['n_sim_trials']} simulated trials (generator {res['generator_version']}). "
-             f"Seeds {list(range(res['seeds']))}: mean ± std over seeds. Wall time {res['wall_s'] / 60:.1f} min "
+             f"Seeds {list(range(res['seeds']))}: mean ± std over seeds. Wall time {res['wall_s'] / 60:.1f} min, summed over its calls, "
              f"on {res['machine']}.", ""]
     for title, key, label in (("Training users", "by_users", "users"), ("Data efficiency", "curve", "trials")):
         lines += [f"## {title}", "", f"| {label} | model | accuracy | edit | F1@10 | F1@25 | F1@50 |",
@@ -170,9 +194,11 @@ def main() -> None:
                     help=f"JIGSAWS task folder, e.g. .../Suturing (default {DEFAULT_JIGSAWS})")
     ap.add_argument("--out", default="runs/sim2real")
     ap.add_argument("--steps", type=int, default=600, help="updates of every run on real data")
-    ap.add_argument("--pretrain-steps", type=int, default=1500)
+    ap.add_argument("--pretrain-steps", type=int, default=3000, help="updates of the pretraining on sim data")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=1, help="generation worker processes")
+    ap.add_argument("--only-seeds", help="comma-separated seeds to train, writing no results (to run seeds side by "
+                    "side in separate calls; a last call without it then reads them all)")
     ap.add_argument("--sim", help="an existing kinematics dataset of ours to pretrain on (default: generate "
                     "SIM_SPEC into OUT/sim)")
     args = ap.parse_args()
@@ -182,6 +208,13 @@ def main() -> None:
         raise SystemExit(2)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    setup = {"recipe": RECIPE, "steps": args.steps, "pretrain_steps": args.pretrain_steps, "sim": args.sim}
+    stored = out / "setup.json"
+    if stored.exists() and json.loads(stored.read_text()) != setup:
+        print(f"error: {out} holds runs of another setup ({stored.read_text().strip()}); pass another --out or "
+              "the same recipe and budgets", file=sys.stderr)
+        raise SystemExit(2)
+    stored.write_text(json.dumps(setup))
     start = time.perf_counter()
     sim_dir = Path(args.sim) if args.sim else out / "sim"
     if not args.sim:
@@ -193,15 +226,20 @@ def main() -> None:
     sim = open_dataset(sim_dir)
     trials = list(open_dataset(f"jigsaws:{args.jigsaws}"))
     res = _measure(args, out, trials, list(sim))
+    timing = out / "wall.json"  # seconds summed over every call (side-by-side calls add theirs)
+    with _locked(timing):
+        wall = (json.loads(timing.read_text())["wall_s"] if timing.exists() else 0.0) + time.perf_counter() - start
+        timing.write_text(json.dumps({"wall_s": wall}))
+    if args.only_seeds is not None:
+        print(f"seeds {args.only_seeds} done; rerun without --only-seeds to write the results")
+        return
     users = res["users"]
     res |= {"steps": args.steps, "pretrain_steps": args.pretrain_steps, "seeds": args.seeds, "recipe": RECIPE,
             "n_sim_trials": len(sim), "generator_version": json.loads((sim_dir / "dataset.json").read_text())
             .get("generator_version"), "n_train_trials_all": min(sum(t.meta["surgeon"] != u for t in trials) for u in users),
             "command": "python experiments/sim2real_jigsaws.py " + " ".join(sys.argv[1:]),
             "machine": f"{os.cpu_count()} CPU cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"}
-    timing = out / "wall.json"
-    res["wall_s"] = (json.loads(timing.read_text())["wall_s"] if timing.exists() else 0.0) + time.perf_counter() - start
-    timing.write_text(json.dumps({"wall_s": res["wall_s"]}))
+    res["wall_s"] = wall
     text = _markdown(res)
     curves = _curves(res)
     results_dir = Path(__file__).parent / "results"
