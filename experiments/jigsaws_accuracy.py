@@ -144,7 +144,8 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=600, help="predictor updates of every run")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--workers", type=int, default=1, help="seeds evaluated side by side (one process each)")
-    ap.add_argument("--only", default=None, help="comma-separated step names to run (default every step)")
+    ap.add_argument("--only", default=None, help="comma-separated step names to run (default every step); a step "
+                    "left out is not added to the recipe that later steps build on")
     args = ap.parse_args()
     if not Path(args.jigsaws, "kinematics").is_dir():
         print(f"error: --jigsaws {args.jigsaws} is not a JIGSAWS task folder (no kinematics/); pass your copy's "
