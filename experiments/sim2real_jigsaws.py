@@ -136,7 +136,7 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
 @contextlib.contextmanager
 def _locked(path: Path):
     """An exclusive lock on ``path``.lock for the block (calls running side by side share ``path``)."""
-    with open(path.with_suffix(".lock"), "w") as f:
+    with open(path.parent / f"{path.name}.lock", "w") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         yield
 
@@ -220,9 +220,10 @@ def main() -> None:
     if not args.sim:
         spec = out / "sim_spec.json"
         spec.write_text(json.dumps(SIM_SPEC))
-        if stise(["generate", "--config", str(spec), "--out", str(sim_dir), "--workers", str(args.workers),
-                  "--no-progress"]) != 0:
-            raise SystemExit("failed: stise generate")
+        with _locked(sim_dir):  # calls side by side: one generates, the others then find it done
+            if stise(["generate", "--config", str(spec), "--out", str(sim_dir), "--workers", str(args.workers),
+                      "--no-progress"]) != 0:
+                raise SystemExit("failed: stise generate")
     sim = open_dataset(sim_dir)
     trials = list(open_dataset(f"jigsaws:{args.jigsaws}"))
     res = _measure(args, out, trials, list(sim))

@@ -69,11 +69,10 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in args.seeds.split(",")]
     if "build" in steps:
-        _timed(["suite", "build", "--name", "stisebench-c", "--out", str(suite), "--workers",
-                                 str(args.workers), "--no-progress"], out / "build.wall.json")
+        _timed(["suite", "build", "--name", "stisebench-c", "--out", str(suite), "--workers", str(args.workers),
+                "--no-progress"], out / "build.wall.json")
     if "reference" in steps and (not (suite / "reference.json").is_file() or (out / "reference.wall.json").is_file()):
-        _timed(["suite", "reference", "--suite", str(suite), "--no-progress"],
-                                    out / "reference.wall.json")
+        _timed(["suite", "reference", "--suite", str(suite), "--no-progress"], out / "reference.wall.json")
     if args.ship_reference:
         from eval.suite import SHIPPED
 
@@ -86,15 +85,15 @@ def main() -> None:
             if not link.exists():
                 link.parent.mkdir(parents=True, exist_ok=True)
                 link.symlink_to((suite / name).resolve())
-        _timed(["shift", "--preset", "invariance", "--models", ",".join(MODELS), "--seeds",
-                                 args.seeds, "--max-steps", str(args.max_steps), "--out", str(models), "--no-progress",
-                                 "--factors", "light.intensity", "--severities", "1"], out / "train.wall.json")
+        _timed(["shift", "--preset", "invariance", "--models", ",".join(MODELS), "--seeds", args.seeds,
+                "--max-steps", str(args.max_steps), "--out", str(models), "--no-progress",
+                "--factors", "light.intensity", "--severities", "1"], out / "train.wall.json")
     boards = []
     for seed in seeds if "score" in steps else []:
         runs = [str(models / "nominal" / f"seed-{seed}" / "runs" / "split-test" / f"{m}-causal") for m in MODELS]
         board_dir = out / f"scores-seed-{seed}"
-        _timed(["suite", "score", "--suite", str(suite), "--runs", ",".join(runs), "--out",
-                                         str(board_dir), "--no-progress"], out / f"score-{seed}.wall.json")
+        _timed(["suite", "score", "--suite", str(suite), "--runs", ",".join(runs), "--out", str(board_dir),
+                "--no-progress"], out / f"score-{seed}.wall.json")
         boards.append(json.loads((board_dir / "leaderboard.json").read_text()))
     if len(boards) != len(seeds) or not all((out / f"{s}.wall.json").is_file() for s in ("build", "train")):
         print(f"steps {steps} done; the table needs every step")

@@ -469,8 +469,7 @@ class _Trainer:
         cfg = self.config
         if "kin" not in batch or not (cfg.kin_noise or cfg.kin_scale or cfg.kin_offset):
             return batch
-        digest = hashlib.sha256(f"stisenet.augment:{cfg.seed}:{self.group.rank}:{step}".encode()).digest()
-        generator = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") % 2**63)
+        generator = torch.Generator().manual_seed(_derived_seed("stisenet.augment", cfg.seed, self.group.rank, step))
         return {**batch, "kin": augment_kinematics(batch["kin"], noise=cfg.kin_noise, scale=cfg.kin_scale,
                                                    offset=cfg.kin_offset, generator=generator)}
 
@@ -677,10 +676,15 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _derived_seed(name: str, *parts: int) -> int:
+    """A seed in [0, 2**63) that is a stable function of a stream name and integers (sha256 of them)."""
+    digest = hashlib.sha256(":".join([name, *map(str, parts)]).encode()).digest()
+    return int.from_bytes(digest[:8], "little") % 2**63
+
+
 def _stream_seed(seed: int, rank: int) -> int:
     """Seed of a rank's training randomness, derived from the run seed (distinct from the init seed)."""
-    digest = hashlib.sha256(f"stisenet.train:{seed}:{rank}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") % 2**63
+    return _derived_seed("stisenet.train", seed, rank)
 
 
 def _rng_state() -> dict:

@@ -22,7 +22,7 @@ def test_augmentation_by_hand_and_only_from_its_generator():
     assert torch.equal(kin, torch.arange(12, dtype=torch.float32).reshape(1, 4, 3))  # the input is not modified
 
 
-def test_augmented_training_differs_resumes_exactly_and_leaves_validation_alone(tmp_path):
+def test_augmented_training_differs_from_plain_and_resumes_exactly(tmp_path):
     data = trials(range(2), n_frames=150)
     plain = train_config(model=tiny_config(modalities="kin", variant="na"), ckpt_every=3)
     aug = dataclasses.replace(plain, kin_noise=0.3, kin_scale=0.2, kin_offset=0.2)
