@@ -61,15 +61,19 @@ def _merge(config: dict, delta: dict) -> dict:
     return merged
 
 
-def _evaluate(uri: str, out: Path, config: dict, models, settings, steps: int, seed: int) -> tuple[dict, float]:
+def _evaluate(uri: str, out: Path, config: dict, models, settings, steps: int, seed: int, *,
+              protocol: str = "louo", modalities: str | None = None) -> tuple[dict, float]:
     """One ``stise evaluate`` (resumed when done before) and its wall time (s), kept from the call that finished it.
 
-    It runs as its own process (``python -m stisebench.cli``), so that seeds can run side by side."""
+    It runs as its own process (``python -m stisebench.cli``), so that seeds can run side by side.
+    ``protocol`` and ``modalities`` (``--modalities``; None: the data's default) go to the command
+    line."""
     out.parent.mkdir(parents=True, exist_ok=True)
     timing = out.parent / f"{out.name}.wall.json"
     cfg = out.parent / f"{out.name}.config.json"
     cfg.write_text(json.dumps(config, indent=1))
-    cmd = ["evaluate", "--data", uri, "--protocol", "louo", "--models", ",".join(models),
+    cmd = ["evaluate", "--data", uri, "--protocol", protocol, "--models", ",".join(models),
+           *(["--modalities", modalities] if modalities else []),
            "--settings", ",".join(settings), "--max-steps", str(steps), "--seed", str(seed),
            "--config", str(cfg), "--out", str(out), "--no-progress"]
     print("$ stise " + " ".join(cmd), flush=True)

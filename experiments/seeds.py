@@ -1,0 +1,171 @@
+"""How many seeds does the held-out-technique comparison need? StiseNet, NO and NA over 10 seeds.
+
+The recipe search (experiments/recipes.py) compares StiseNet with its ablations on 3 seeds. With
+the vertical technique held out, one model's accuracy moves by 10 to 20 points from one seed to
+the next, so 3 seeds can put either model ahead. This experiment runs the same comparison (the
+``invariance`` preset, held-out technique, kinematics and events, 300 P1 updates, the default
+recipe) on ``--seeds`` (default 10), causal and non-causal, and reports:
+
+- mean ± std over seeds and the 95 % confidence interval of the mean (Student's t);
+- the paired differences (same seed: same data order and feature-extractor start) StiseNet - NA,
+  NO - NA and StiseNet - NO, their 95 % intervals and how many seeds each is positive on;
+- over every 3-seed subset of the seeds, how often the paper's order StiseNet > NO > NA comes out
+  and the range of StiseNet - NA: what a 3-seed experiment could have reported;
+- per held-out technique, mean ± std;
+- causal only, the diagnostic "E only" model: NO with every adversarial and reconstruction weight
+  at 0 (beta = gamma = delta = 0), i.e. NA with the encoder E between H and M.
+
+    python experiments/seeds.py --out runs/seeds --workers 2
+
+``--data`` reads a finished ``invariance`` dataset (e.g. runs/recipes/data) instead of generating
+OUT/data. Every evaluation resumes when the script is run again; OUT/results.{json,md} are
+rewritten from the finished evaluations and copied to experiments/results/seeds.*.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from jigsaws_accuracy import _evaluate  # experiments/jigsaws_accuracy.py: one `stise evaluate` as a process
+from stisenet.config import RECIPES
+
+MODELS = ("stisenet", "no", "na")
+SETTINGS = ("causal", "non-causal")
+#: The diagnostic: NO with beta = gamma = delta = 0 (L_M alone), so P1 differs from NA only by E.
+E_ONLY = RECIPES["default"] | {"beta": 0.0, "gamma": 0.0, "delta": 0.0}
+PAIRS = (("stisenet", "na"), ("no", "na"), ("stisenet", "no"), ("E only", "na"))
+
+
+def _ci(values) -> list[float]:
+    """[mean, std, half-width of the 95 % confidence interval of the mean] (Student's t, n - 1 dof)."""
+    v = np.asarray(values, dtype=float)
+    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    return [round(float(v.mean()), 2), round(float(v.std()), 2), round(half, 2)]
+
+
+def _per_seed(results: list[dict], setting: str) -> dict:
+    """model -> {"accuracy": [per seed split mean], "splits": {split: [per seed]}} for one setting."""
+    out: dict = {}
+    for res in results:
+        table = next(t for t in res["tables"] if t["setting"] == setting)
+        for row in table["rows"]:
+            out.setdefault(row["model"], {"accuracy": [], "splits": {}})["accuracy"].append(row["accuracy"])
+        for s in table["per_split"]:
+            out[s["model"]]["splits"].setdefault(s["split"].split("=")[-1], []).append(s["accuracy"])
+    return out
+
+
+def _analyse(per_seed: dict) -> dict:
+    """The statistics of the module docstring for one setting's per-seed accuracies."""
+    models = {m: {"accuracy": _ci(v["accuracy"]), "per_seed": [round(a, 2) for a in v["accuracy"]],
+                  "splits": {s: _ci(a) for s, a in v["splits"].items()}} for m, v in per_seed.items()}
+    out = {"models": models, "pairs": {}}
+    for a, b in PAIRS:
+        if a in per_seed and b in per_seed:
+            d = np.subtract(per_seed[a]["accuracy"], per_seed[b]["accuracy"])
+            out["pairs"][f"{a} − {b}"] = {"difference": _ci(d), "positive": int((d > 0).sum()), "n": len(d)}
+    if all(m in per_seed for m in MODELS):
+        acc = {m: np.asarray(per_seed[m]["accuracy"]) for m in MODELS}
+        subsets = list(itertools.combinations(range(len(acc["na"])), 3))
+        order = [acc["stisenet"][list(s)].mean() > acc["no"][list(s)].mean() > acc["na"][list(s)].mean()
+                 for s in subsets]
+        gap = [acc["stisenet"][list(s)].mean() - acc["na"][list(s)].mean() for s in subsets]
+        out["three_seed_subsets"] = {"n": len(subsets), "paper_order": int(sum(order)),
+                                     "stisenet_minus_na": [round(min(gap), 2), round(max(gap), 2)],
+                                     "stisenet_3_above_na": int(sum(g >= 3 for g in gap))}
+    return out
+
+
+def _cell(stat) -> str:
+    return f"{stat[0]:.1f} ± {stat[1]:.1f}"
+
+
+def _markdown(result: dict) -> str:
+    seeds = result["seeds"]
+    lines = ["# How many seeds does the held-out-technique comparison need?", "",
+             f"`{result['command']}`", "",
+             f"Data: {result['data']}. Held-out technique (3 splits), kinematics + events, {result['max_steps']} P1 "
+             f"(predictor) updates per run, the default recipe, seeds {seeds[0]}..{seeds[-1]} ({len(seeds)}). Each "
+             "seed's number is the mean over the 3 splits (windowed reading). mean ± std over seeds, and the 95 % "
+             f"confidence interval of the mean (t). Wall time {result['wall_s'] / 60:.1f} min summed over the "
+             f"evaluations ({result['workers']} side by side on {result['machine']}).", ""]
+    for setting, a in result["settings"].items():
+        splits = list(next(iter(a["models"].values()))["splits"])
+        lines += [f"## {setting}", "", "| model | accuracy | 95 % CI of the mean | " + " | ".join(splits) + " |",
+                  "|---|---|---|" + "---|" * len(splits)]
+        for m, c in a["models"].items():
+            acc = c["accuracy"]
+            lines.append(f"| {m} | {_cell(acc)} | {acc[0] - acc[2]:.1f} – {acc[0] + acc[2]:.1f} | "
+                         + " | ".join(_cell(c["splits"][s]) for s in splits) + " |")
+        lines += ["", "| paired difference (same seed) | mean ± std | 95 % CI | seeds positive |", "|---|---|---|---|"]
+        for name, p in a["pairs"].items():
+            d = p["difference"]
+            lines.append(f"| {name} | {d[0]:+.1f} ± {d[1]:.1f} | {d[0] - d[2]:+.1f} – "
+                         f"{d[0] + d[2]:+.1f} | {p['positive']} / {p['n']} |")
+        sub = a.get("three_seed_subsets")
+        if sub:
+            lines += ["", f"Over the {sub['n']} subsets of 3 of these seeds: StiseNet > NO > NA in "
+                          f"{sub['paper_order']}; StiseNet − NA from {sub['stisenet_minus_na'][0]:+.1f} to "
+                          f"{sub['stisenet_minus_na'][1]:+.1f} points; StiseNet at least 3 points above NA in "
+                          f"{sub['stisenet_3_above_na']}."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/seeds")
+    ap.add_argument("--data", help="a finished invariance-preset dataset (default: generate OUT/data)")
+    ap.add_argument("--seeds", default=",".join(map(str, range(10))))
+    ap.add_argument("--max-steps", type=int, default=300, help="P1 updates of every run")
+    ap.add_argument("--workers", type=int, default=1, help="seeds evaluated side by side (one process each)")
+    args = ap.parse_args()
+    out, seeds = Path(args.out), [int(s) for s in args.seeds.split(",")]
+    if len(seeds) < 3:
+        raise SystemExit(f"--seeds {args.seeds}: give at least 3 seeds (the analysis takes 3-seed subsets)")
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"data": "invariance preset (every nuisance random)", "max_steps": args.max_steps, "seeds": seeds,
+              "workers": args.workers, "wall_s": 0.0, "machine": f"{os.cpu_count()} CPU cores",
+              "command": "python experiments/seeds.py " + " ".join(sys.argv[1:])}
+    data = Path(args.data) if args.data else out / "data"
+    if not args.data:
+        generation = out / "generate.wall.json"  # kept from the call that made the data
+        start = time.perf_counter()
+        cmd = ["generate", "--preset", "invariance", "--out", str(data), "--workers", "2", "--no-progress"]
+        if subprocess.run([sys.executable, "-m", "stisebench.cli", *cmd]).returncode:
+            raise SystemExit(f"failed: stise {' '.join(cmd)}")
+        if not generation.exists():
+            generation.write_text(json.dumps({"wall_s": round(time.perf_counter() - start, 1)}))
+        result["wall_s"] += json.loads(generation.read_text())["wall_s"]
+    jobs = [(out / "compare" / f"seed-{s}", RECIPES["default"], MODELS, SETTINGS, s) for s in seeds]
+    jobs += [(out / "e-only" / f"seed-{s}", E_ONLY, ("no",), ("causal",), s) for s in seeds]
+    with ThreadPoolExecutor(args.workers) as pool:
+        done = list(pool.map(lambda j: _evaluate(str(data), j[0], {"model": j[1]}, j[2], j[3], args.max_steps, j[4],
+                                                 protocol="held_out_technique", modalities="kin,evt"), jobs))
+    result["wall_s"] = round(result["wall_s"] + sum(wall for _, wall in done), 1)
+    compare, e_only = [r for r, _ in done[:len(seeds)]], [r for r, _ in done[len(seeds):]]
+    per_seed = {s: _per_seed(compare, s) for s in SETTINGS}
+    per_seed["causal"]["E only"] = _per_seed(e_only, "causal")["no"]
+    result["settings"] = {s: _analyse(per_seed[s]) for s in SETTINGS}
+    text = _markdown(result)
+    (out / "results.json").write_text(json.dumps(result, indent=1))
+    (out / "results.md").write_text(text)
+    results_dir = Path(__file__).parent / "results"
+    (results_dir / "seeds.json").write_text(json.dumps(result, indent=1))
+    (results_dir / "seeds.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
