@@ -98,23 +98,51 @@ def test_tooltips_project_onto_their_masks_in_stored_episodes(tiny):
     assert checked > 20 and hits / checked > 0.9  # the rest are occluded (e.g. behind the other tool)
 
 
-#: sha256 of the tiny preset's arrays that do not depend on the GL driver (every episode, in id
-#: order; rendered pixels are left out). A change means the same spec gives other arrays: bump
-#: generators.format.GENERATOR_VERSION, then update this digest. Generator 0.5.0: the surgeons'
-#: kinematic style (motion speed, reach, tremor, grip habits) and squeezed (negative) gripper angles.
-TINY_NON_IMAGE_DIGEST = "c28e43705b7b94f4ee7d5c478b3a831f24c9ca4c67049c38b3265cadf324563a"
+#: The tiny preset's arrays that do not depend on the GL driver, pinned (rendered pixels are left
+#: out). Integer arrays by sha256; float arrays by a fingerprint compared to within PINNED_TOLERANCE:
+#: per episode and column, the sum, the sum of squares and the frame-weighted sum. Not their bytes:
+#: the matrix products of the motion go through OpenBLAS, whose kernel (chosen per CPU: Haswell,
+#: SkylakeX, ...) moves the last bits (at most 2e-15 here), so a byte digest differs between
+#: machines. A change means the same spec gives other arrays: bump
+#: generators.format.GENERATOR_VERSION, then rewrite the file with ``STISE_REPIN=1 pytest -k pinned``.
+PINNED = REPO / "tests" / "data" / "tiny_pinned.json"
+PINNED_KEYS = ("kinematics", "state", "events", "time", "camera_K", "camera_T_world", "needle_pose")
+PINNED_TOLERANCE = {"rtol": 1e-10, "atol": 1e-10}
+
+
+def pinned_fingerprint(root: Path) -> dict:
+    """Per episode and key: dtype, shape and the sha256 (integers) or the column statistics (floats)."""
+    ds = open_dataset(root)
+    out: dict = {}
+    for eid in ds.ids:
+        for key in PINNED_KEYS:
+            a = ds.arrays(eid)[key][:]
+            entry: dict = {"dtype": str(a.dtype), "shape": list(a.shape)}
+            if a.dtype.kind in "iub":
+                entry["sha256"] = hashlib.sha256(a.tobytes()).hexdigest()
+            else:
+                x = a.reshape(len(a), -1).astype(np.float64)  # (T, columns)
+                w = np.arange(1, len(a) + 1)[:, None] / len(a)  # (T, 1) frame weights
+                entry["stats"] = [x.sum(0).tolist(), (x * x).sum(0).tolist(), (w * x).sum(0).tolist()]
+            out[f"{eid}/{key}"] = entry
+    return out
 
 
 def test_the_tiny_presets_non_image_arrays_are_pinned(tiny):
-    ds = open_dataset(tiny)
-    h = hashlib.sha256()
-    for eid in ds.ids:
-        g = ds.arrays(eid)
-        for key in ("kinematics", "state", "events", "time", "camera_K", "camera_T_world", "needle_pose"):
-            a = g[key][:]
-            h.update(f"{eid}/{key}/{a.dtype}/{a.shape}".encode())
-            h.update(a.tobytes())
-    assert h.hexdigest() == TINY_NON_IMAGE_DIGEST
+    got = pinned_fingerprint(tiny)
+    if os.environ.get("STISE_REPIN") == "1":
+        PINNED.parent.mkdir(exist_ok=True)
+        PINNED.write_text(json.dumps(got, indent=0) + "\n")
+        pytest.skip(f"STISE_REPIN=1: wrote {PINNED.relative_to(REPO)}")
+    want = json.loads(PINNED.read_text())
+    assert sorted(got) == sorted(want), "other episodes or keys than the pinned ones"
+    for name, entry in want.items():
+        assert got[name].keys() == entry.keys() and got[name]["dtype"] == entry["dtype"], name
+        assert got[name]["shape"] == entry["shape"], name
+        if "sha256" in entry:
+            assert got[name]["sha256"] == entry["sha256"], name
+        else:
+            np.testing.assert_allclose(got[name]["stats"], entry["stats"], **PINNED_TOLERANCE, err_msg=name)
 
 
 def test_same_spec_same_arrays(tiny, tmp_path):
