@@ -28,6 +28,10 @@ experiments/results/jigsaws_accuracy.json), for StiseNet, NA and the LSTM and TC
 
     python experiments/seeds.py --jigsaws /path/to/JIGSAWS/Suturing --out runs/seeds-jigsaws --workers 2
 
+``--config FILE`` (a TrainConfig JSON; its ``model`` fields merge into the recipe's), ``--models``
+and ``--settings`` vary the comparison; with ``--config`` the results go to
+``<stem>-<config file name>.*`` (no E-only runs then, nor with ``--models``); give such a run its own ``--out``.
+
 Every evaluation resumes when the script is run again; OUT/results.{json,md} are rewritten from
 the finished evaluations and copied to experiments/results/seeds.* (seeds_jigsaws.* with
 ``--jigsaws``).
@@ -48,7 +52,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from jigsaws_accuracy import _evaluate  # experiments/jigsaws_accuracy.py: one `stise evaluate` as a process
+from jigsaws_accuracy import _evaluate, _merge  # experiments/jigsaws_accuracy.py: one `stise evaluate` as a process
 from stisenet.config import RECIPES
 
 #: The diagnostic: NO with beta = gamma = delta = 0 (L_M alone), so P1 differs from NA only by E.
@@ -71,11 +75,13 @@ STUDIES = {
     "sim": {"models": ("stisenet", "no", "na"), "settings": ("causal", "non-causal"),
             "tables": ("causal", "non-causal"), "protocol": "held_out_technique", "modalities": "kin,evt",
             "steps": 300, "pairs": (("stisenet", "na"), ("no", "na"), ("stisenet", "no"), ("E only", "na")),
-            "claim": _paper_order, "claim_text": "StiseNet > NO > NA", "stem": "seeds"},
+            "claim": _paper_order, "claim_models": ("stisenet", "no", "na"), "claim_text": "StiseNet > NO > NA",
+            "stem": "seeds"},
     "jigsaws": {"models": ("stisenet", "na", "lstm", "tcn"), "settings": ("causal",),
                 "tables": ("causal", "causal (stream)"), "protocol": "louo", "modalities": None, "steps": 600,
                 "pairs": (("na", "tcn"), ("na", "lstm"), ("stisenet", "tcn"), ("stisenet", "na")),
-                "claim": _above_baselines, "claim_text": "NA and StiseNet above both LSTM and TCN",
+                "claim": _above_baselines, "claim_models": ("stisenet", "na", "lstm", "tcn"),
+                "claim_text": "NA and StiseNet above both LSTM and TCN",
                 "stem": "seeds_jigsaws"},
 }
 
@@ -108,6 +114,8 @@ def _analyse(per_seed: dict, study: dict) -> dict:
         if a in per_seed and b in per_seed:
             d = np.subtract(per_seed[a]["accuracy"], per_seed[b]["accuracy"])
             out["pairs"][f"{a} − {b}"] = {"difference": _ci(d), "positive": int((d > 0).sum()), "n": len(d)}
+    if not all(m in per_seed for m in study["claim_models"]):
+        return out
     acc = {m: np.asarray(per_seed[m]["accuracy"]) for m in study["models"]}
     subsets = list(itertools.combinations(range(len(acc["na"])), 3))
     claims = [study["claim"]({m: float(a[list(s)].mean()) for m, a in acc.items()}) for s in subsets]
@@ -163,6 +171,9 @@ def main() -> None:
     ap.add_argument("--seeds", default=",".join(map(str, range(10))))
     ap.add_argument("--max-steps", type=int, help="P1 updates of every run (default 300 in sim, 600 on JIGSAWS)")
     ap.add_argument("--workers", type=int, default=1, help="seeds evaluated side by side (one process each)")
+    ap.add_argument("--config", help="TrainConfig JSON merged over the recipe (results: <stem>-<its name>.*)")
+    ap.add_argument("--models", help="comma-separated models (default: the comparison's)")
+    ap.add_argument("--settings", help="causal and/or non-causal (default: the comparison's)")
     args = ap.parse_args()
     out, seeds = Path(args.out), [int(s) for s in args.seeds.split(",")]
     if len(seeds) < 3:
@@ -172,7 +183,15 @@ def main() -> None:
     if args.jigsaws and not Path(args.jigsaws, "kinematics").is_dir():
         raise SystemExit(f"--jigsaws {args.jigsaws} is not a JIGSAWS task folder (no kinematics/); pass its Suturing "
                          "folder")
-    study = STUDIES["jigsaws" if args.jigsaws else "sim"]
+    study = dict(STUDIES["jigsaws" if args.jigsaws else "sim"])
+    default_runs = not (args.config or args.models)  # the E-only diagnostic goes with the default comparison only
+    if args.models:
+        study["models"] = tuple(args.models.split(","))
+    if args.settings:
+        study["settings"] = tuple(args.settings.split(","))
+        study["tables"] = tuple(t for t in study["tables"] if t.split(" ")[0] in study["settings"])
+    if args.config:
+        study["stem"] += "-" + Path(args.config).stem
     steps = args.max_steps or study["steps"]
     out.mkdir(parents=True, exist_ok=True)
     result = {"max_steps": steps, "seeds": seeds, "workers": args.workers, "wall_s": 0.0,
@@ -188,8 +207,12 @@ def main() -> None:
         result |= {"comparison": "held-out-technique", "data": "invariance preset (every nuisance random)",
                    "protocol": "Held-out technique (3 splits), kinematics + events, windowed reading",
                    "recipe": "the default recipe"}
+    if args.config:
+        extra = json.loads(Path(args.config).read_text())
+        config = _merge(config, extra)
+        result["recipe"] += f", with {json.dumps(extra)}"
     jobs = [(out / "compare" / f"seed-{s}", config, study["models"], study["settings"], s) for s in seeds]
-    if not args.jigsaws:
+    if not args.jigsaws and default_runs:
         jobs += [(out / "e-only" / f"seed-{s}", {"model": E_ONLY}, ("no",), ("causal",), s) for s in seeds]
     with ThreadPoolExecutor(args.workers) as pool:
         done = list(pool.map(lambda j: _evaluate(uri, j[0], j[1], j[2], j[3], steps, j[4],
