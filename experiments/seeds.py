@@ -70,18 +70,19 @@ def _above_baselines(acc: dict) -> tuple[bool, float]:
 
 
 #: The two comparisons: the models, the settings run and the tables read, the paired differences,
-#: and the claim tested on every 3-seed subset (``claim(means) -> (holds, StiseNet - NA)``).
+#: and the claim tested on every 3-seed subset (``claim(means) -> (holds, StiseNet - NA)``), with
+#: the StiseNet - NA margin the target asks for (``gap_target``; None: none).
 STUDIES = {
     "sim": {"models": ("stisenet", "no", "na"), "settings": ("causal", "non-causal"),
             "tables": ("causal", "non-causal"), "protocol": "held_out_technique", "modalities": "kin,evt",
             "steps": 300, "pairs": (("stisenet", "na"), ("no", "na"), ("stisenet", "no"), ("E only", "na")),
             "claim": _paper_order, "claim_models": ("stisenet", "no", "na"), "claim_text": "StiseNet > NO > NA",
-            "stem": "seeds"},
+            "gap_target": 3, "stem": "seeds"},
     "jigsaws": {"models": ("stisenet", "na", "lstm", "tcn"), "settings": ("causal",),
                 "tables": ("causal", "causal (stream)"), "protocol": "louo", "modalities": None, "steps": 600,
                 "pairs": (("na", "tcn"), ("na", "lstm"), ("stisenet", "tcn"), ("stisenet", "na")),
                 "claim": _above_baselines, "claim_models": ("stisenet", "na", "lstm", "tcn"),
-                "claim_text": "NA and StiseNet above both LSTM and TCN",
+                "claim_text": "NA and StiseNet above both LSTM and TCN", "gap_target": None,
                 "stem": "seeds_jigsaws"},
 }
 
@@ -122,8 +123,9 @@ def _analyse(per_seed: dict, study: dict) -> dict:
     gap = [g for _, g in claims]
     out["three_seed_subsets"] = {"n": len(subsets), "claim": study["claim_text"],
                                  "holds": int(sum(h for h, _ in claims)),
-                                 "stisenet_minus_na": [round(min(gap), 2), round(max(gap), 2)],
-                                 "stisenet_3_above_na": int(sum(g >= 3 for g in gap))}
+                                 "stisenet_minus_na": [round(min(gap), 2), round(max(gap), 2)]}
+    if study["gap_target"] is not None:
+        out["three_seed_subsets"]["stisenet_3_above_na"] = int(sum(g >= study["gap_target"] for g in gap))
     return out
 
 
@@ -157,8 +159,9 @@ def _markdown(result: dict) -> str:
         if sub:
             lines += ["", f"Over the {sub['n']} subsets of 3 of these seeds: {sub['claim']} in "
                           f"{sub['holds']}; StiseNet − NA from {sub['stisenet_minus_na'][0]:+.1f} to "
-                          f"{sub['stisenet_minus_na'][1]:+.1f} points; StiseNet at least 3 points above NA in "
-                          f"{sub['stisenet_3_above_na']}."]
+                          f"{sub['stisenet_minus_na'][1]:+.1f} points"
+                          + (f"; StiseNet at least 3 points above NA in {sub['stisenet_3_above_na']}"
+                             if "stisenet_3_above_na" in sub else "") + "."]
         lines.append("")
     return "\n".join(lines)
 
@@ -245,6 +248,7 @@ def _sim_data(args, out: Path, result: dict) -> Path:
         generation.write_text(json.dumps({"wall_s": round(time.perf_counter() - start, 1)}))
     result["wall_s"] += json.loads(generation.read_text())["wall_s"]
     return data
+
 
 if __name__ == "__main__":
     main()
