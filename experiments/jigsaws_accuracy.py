@@ -46,6 +46,12 @@ STEPS: list[tuple[str, str, dict]] = [
      {"model": {"n_kin": 64}}),
     ("augment", "training kinematics perturbed: per-window gain and offset and per-frame noise, each std 0.2 "
      "(z units)", {"kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2}),
+    ("context", "4 s windows (t_obs 40): twice the context per frame, for training and the windowed reading",
+     {"model": {"t_obs": 40}}),
+    ("balance", "class-balanced state loss: each frame weighted by (N / (C n_c)) ** 0.5 of its gesture's training "
+     "frequency", {"class_balance": 0.5}),
+    ("lr", "learning rate 3e-3 instead of 1e-3 (the value that lifted every model in the simulated held-out-"
+     "technique study, seeds-lr3.md)", {"model": {"lr": 3e-3}}),
 ]
 #: Scored at every step / only at the last one.
 MODELS = ("na", "lstm", "tcn")

@@ -31,7 +31,8 @@ from stisenet.config import StiseNetConfig
 from stisenet.variants import ADVERSARIAL
 
 
-def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
+                         weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean cross-entropy over the frames whose target is not -1 (0 when there are none).
 
     Parameters
@@ -40,10 +41,44 @@ def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Te
         (B, T, C) class logits.
     target : torch.Tensor
         (B, T) integer class ids, -1 where unlabeled.
+    weight : torch.Tensor, optional
+        (C,) per-class weights (:func:`class_weights`): the mean is then weighted, each frame's
+        term times its class's weight, divided by the sum of those weights.
     """
     flat_logits, flat_target = logits.flatten(0, 1), target.flatten().long()  # (B*T, C), (B*T,)
-    total = F.cross_entropy(flat_logits, flat_target, ignore_index=-1, reduction="sum")
-    return total / (target != -1).sum().clamp(min=1)
+    total = F.cross_entropy(flat_logits, flat_target, weight=weight, ignore_index=-1, reduction="sum")
+    labelled = flat_target != -1
+    if weight is None:
+        return total / labelled.sum().clamp(min=1)
+    return total / weight[flat_target[labelled]].sum().clamp(min=1e-12)
+
+
+def class_weights(counts: torch.Tensor, power: float) -> torch.Tensor:
+    """Per-class loss weights from training frame counts: ``(N / (C n_c)) ** power``.
+
+    ``N`` is the number of labelled frames, ``C`` the number of classes that occur (``n_c > 0``);
+    a class that never occurs gets weight 1 (it is never a target). ``power`` 0 gives all ones,
+    1 inverse frequency (every class then weighs as much in total), values between soften it.
+
+    Parameters
+    ----------
+    counts : torch.Tensor
+        (C,) labelled frames per class.
+    power : float
+        Exponent in [0, 1].
+
+    Examples
+    --------
+    >>> class_weights(torch.tensor([30, 10, 0]), 1.0)
+    tensor([0.6667, 2.0000, 1.0000])
+    >>> class_weights(torch.tensor([30, 10, 0]), 0.0)
+    tensor([1., 1., 1.])
+    """
+    counts = counts.double()
+    seen = counts > 0
+    weights = torch.ones_like(counts)
+    weights[seen] = (counts.sum() / (seen.sum() * counts[seen])) ** power
+    return weights.float()
 
 
 def uniform_cross_entropy(logits: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -92,7 +127,8 @@ def random_code(like: torch.Tensor) -> torch.Tensor:
 
 
 def stisenet_losses(
-    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], config: StiseNetConfig
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], config: StiseNetConfig,
+    class_weight: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Every loss term of one batch, and the two sides' objectives.
 
@@ -106,6 +142,8 @@ def stisenet_losses(
         (B, T) bool, the real frames of a padded batch.
     config : StiseNetConfig
         Loss weights and variant.
+    class_weight : torch.Tensor, optional
+        (n_classes,) weights of L_M's frames by state (:func:`class_weights`); None: unweighted.
 
     Returns
     -------
@@ -116,7 +154,7 @@ def stisenet_losses(
         P1's without the adversarial terms (``alpha loss_m + beta loss_r``: the warm-up's objective,
         and P1's own part of a gradient-reversal update).
     """
-    terms = {"loss_m": masked_cross_entropy(out["logits"], batch["state"])}
+    terms = {"loss_m": masked_cross_entropy(out["logits"], batch["state"], class_weight)}
     if config.variant not in ADVERSARIAL:  # "na" and the baselines: L_M only
         terms["loss_p1"] = config.alpha * terms["loss_m"]
         return terms

@@ -93,6 +93,12 @@ class TrainConfig:
         an offset of std ``kin_offset``. Drawn from a generator seeded by the run seed, the rank
         and the update index, so a resumed run draws what the uninterrupted one would. Validation
         and inference read the data unchanged.
+    class_balance : float
+        Class-balanced state loss: L_M weights each labelled training frame of state c by
+        ``(N / (C n_c)) ** class_balance`` (``n_c`` frames of c among the ``N`` labelled training
+        frames, ``C`` states seen; :func:`stisenet.losses.class_weights`), and averages over the
+        frames' weights. 0 (the default) is the plain mean, 1 inverse frequency, 0.5 between.
+        Validation and scores are unweighted.
     technique_clusters : dict of str to int, optional
         Technique label source: trial id -> cluster id (the clustering output). None: labels
         from the ground truth ``meta["technique"]``, by a vocabulary of the training trials.
@@ -132,6 +138,7 @@ class TrainConfig:
     kin_noise: float = 0.0
     kin_scale: float = 0.0
     kin_offset: float = 0.0
+    class_balance: float = 0.0
     technique_clusters: dict[str, int] | None = None
     freeze_vis_trunk: bool = False
     unet_init: str | None = None
@@ -174,6 +181,11 @@ class TrainConfig:
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < 10):
                 _fail(name, f"is {value!r}", "use a standard deviation in z units, >= 0 and < 10 (0 disables it)")
             setattr(self, name, float(value))
+        if not (isinstance(self.class_balance, (int, float)) and not isinstance(self.class_balance, bool)
+                and 0 <= self.class_balance <= 1):
+            _fail("class_balance", f"is {self.class_balance!r}", "use an exponent in [0, 1] (0: unweighted, "
+                  "1: inverse class frequency)")
+        self.class_balance = float(self.class_balance)
         if self.technique_clusters is not None:
             clusters = self.technique_clusters
             if not isinstance(clusters, Mapping) or not all(

@@ -31,10 +31,14 @@ class ScheduledAdversarialOptimizer:
     ----------
     model : StiseNet
         The model; its config gives the schedule, learning rate, gradient clipping and loss weights.
+    class_weight : torch.Tensor, optional
+        (n_classes,) weights of the state loss L_M by class (:func:`stisenet.losses.class_weights`),
+        on the model's device; None: unweighted.
     """
 
-    def __init__(self, model: StiseNet):
+    def __init__(self, model: StiseNet, class_weight: torch.Tensor | None = None):
         self.model = model
+        self.class_weight = class_weight
         self.config = model.config
         self.p1_params = [p for p in model.p1_parameters() if p.requires_grad]  # frozen modules stay out
         self.p2_params = [p for p in model.p2_parameters() if p.requires_grad]
@@ -70,21 +74,21 @@ class ScheduledAdversarialOptimizer:
         self.model.zero_grad(set_to_none=True)
         if phase in ("p1", "warmup"):
             out = self.model(batch)
-            terms = stisenet_losses(out, batch, self.config)
+            terms = stisenet_losses(out, batch, self.config, self.class_weight)
             loss = terms["loss_p1"] if phase == "p1" else terms["loss_task"]  # warm-up: adversarial variants only
             loss.backward(inputs=self.p1_params)
             params, optimizers = self.p1_params, [self.opt_p1]
         elif phase == "joint":
             out = self.model(batch)
             out |= self.model.adversaries(reverse_gradient(out["e1"]), reverse_gradient(out["e2"]))
-            terms = stisenet_losses(out, batch, self.config)
+            terms = stisenet_losses(out, batch, self.config, self.class_weight)
             (terms["loss_task"] + terms["loss_p2"]).backward(inputs=self.p1_params + self.p2_params)
             params, optimizers = self.p1_params + self.p2_params, [self.opt_p1, self.opt_p2]
         else:
             with torch.no_grad():
                 out = self.model(batch)
             out |= self.model.adversaries(out["e1"], out["e2"])  # P2 outputs with a graph over P2 only
-            terms = stisenet_losses(out, batch, self.config)
+            terms = stisenet_losses(out, batch, self.config, self.class_weight)
             terms["loss_p2"].backward()
             params, optimizers = self.p2_params, [self.opt_p2]
         if self.config.grad_clip > 0:

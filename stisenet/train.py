@@ -71,6 +71,11 @@ normalised kinematics of every training batch (:func:`augment_kinematics`), from
 seeded by the run seed, the rank and the update index: no draw from the global RNG, and a resumed
 run draws what the uninterrupted one would.
 
+Class balance. With ``class_balance`` p > 0 (TrainConfig) the state loss L_M weights each frame
+by its class's ``(N / (C n_c)) ** p`` (:func:`stisenet.losses.class_weights`), from the labelled
+frames of the training trials (each frame once, not per overlapping window); every side of the
+schedule uses the same weights. Validation losses and all scores stay unweighted.
+
 Frozen visual trunk. With ``freeze_vis_trunk`` the visual trunk keeps its initial weights (from
 ``unet_init`` when given, as in the paper); its per-frame features are computed once
 (:func:`stisenet.windows.compute_visual_features`) and the visual LSTM trains on them, which makes
@@ -102,7 +107,7 @@ from generators.fileio import DataError, atomic_write, atomic_write_text
 from stisenet.checkpoint import CHECKPOINT_FIX, read_torch_file
 from stisenet.config import StiseNetConfig
 from stisenet.distributed import DistributedStiseNet, ProcessGroup
-from stisenet.losses import masked_cross_entropy
+from stisenet.losses import class_weights, masked_cross_entropy
 from stisenet.model import StiseNet
 from stisenet.runconfig import FORMAT_VERSION, OPERATIONAL_FIELDS, ResolvedRun, TrainConfig, check_same_run
 from stisenet.schedule import ScheduledAdversarialOptimizer
@@ -425,7 +430,10 @@ class _Trainer:
             self.val_loader = DataLoader(val_set, cfg.batch_size, generator=torch.Generator().manual_seed(0),
                                          **loading)
         stepper = self.model if group.world_size == 1 else DistributedStiseNet(self.model, self.device)
-        self.optimizer = ScheduledAdversarialOptimizer(stepper)
+        class_weight = None
+        if cfg.class_balance > 0:  # the state loss weighted by the training frames' class frequencies
+            class_weight = class_weights(dataset.state_counts(cfg.model.n_classes), cfg.class_balance).to(self.device)
+        self.optimizer = ScheduledAdversarialOptimizer(stepper, class_weight)
         self.validates = bool(val_trials)  # on every rank (rank 0 alone holds the validation loader)
         self.stopping = EarlyStopping(cfg.patience)
         self.wall_s, self.clock = 0.0, time.monotonic()  # loop seconds of earlier calls; this call's start

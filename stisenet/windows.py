@@ -664,6 +664,11 @@ class WindowDataset(Dataset):
             what = "frames" if keep_short else f"{t_obs} frames"
             raise ValueError(f"no trial has {what} at {spec.fps} Hz; use longer trials or a smaller t_obs")
 
+    def state_counts(self, n_classes: int) -> torch.Tensor:
+        """(n_classes,) int64: labelled model frames per state over the trials (each frame once)."""
+        labels = torch.cat([seq["state"][seq["state"] >= 0] for seq in self.sequences])
+        return torch.bincount(labels, minlength=n_classes)[:n_classes]
+
     def __len__(self) -> int:
         return len(self.index)
 
