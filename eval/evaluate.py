@@ -280,10 +280,15 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
 def _run(cfg, sets, run_dir: Path, max_steps: int, device, progress: bool, label: str) -> dict[str, dict]:
     """Train one run (unless its scores.json is there) on (train, validation, test) trial lists ``sets``
     and score it on the test trials: mode -> scores, ``"window"`` and, for a causal run, ``"stream"``."""
-    from stisenet.train import train
+    from stisenet.runconfig import ResolvedRun, check_same_run
+    from stisenet.train import CONFIG_FILE, train
 
     train_trials, val_trials, test_trials = sets
-    if not (run_dir / "scores.json").exists():
+    if (run_dir / "scores.json").exists():  # finished before: only if it is this run (train checks the others)
+        resolved = ResolvedRun.from_data(cfg, train_trials, val_trials, 1)
+        check_same_run(run_dir / CONFIG_FILE, resolved.to_dict(), where=str(run_dir), depth=1, ignore=("world_size",),
+                       fix="pass another --out, or delete that folder to train it again")
+    else:
         if progress:  # which run the progress bar below belongs to
             print(f"{label} -> {run_dir}", flush=True)
         train(cfg, train_trials, val_trials, run_dir, max_steps=max_steps, device=device, progress=progress)

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.seeds import paired_difference
+
 #: The JIGSAWS Suturing folder read when --jigsaws is not given.
 DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
                                       Path(__file__).resolve().parents[1] / "data" / "jigsaws-sample"), "Suturing")
@@ -119,6 +121,27 @@ def _summary(results: list[dict]) -> dict:
                 for model, cells in by_model.items()} for s, by_model in table.items()}
 
 
+#: The recipe's paired comparisons (first minus second, seed by seed).
+PAIRS = (("na", "tcn"), ("na", "lstm"), ("stisenet", "na"), ("stisenet", "tcn"))
+
+
+def _paired(results: list[dict]) -> dict:
+    """setting -> "a − b" -> :func:`eval.seeds.paired_difference` of the split-mean accuracies, for PAIRS."""
+    acc: dict = {}
+    for res in results:
+        for t in res["tables"]:
+            for row in t["rows"]:
+                acc.setdefault(t["setting"], {}).setdefault(row["model"], []).append(row["accuracy"])
+    return {setting: {f"{a} − {b}": paired_difference(by[a], by[b]) for a, b in PAIRS if a in by and b in by}
+            for setting, by in acc.items()}
+
+
+def _na_causal_accuracy(results: list[dict]) -> list[float]:
+    """NA's windowed causal accuracy (split mean) of each seed's evaluation, in seed order."""
+    return [next(row["accuracy"] for t in res["tables"] if t["setting"] == "causal"
+                 for row in t["rows"] if row["model"] == "na") for res in results]
+
+
 def _markdown(result: dict) -> str:
     lines = [f"# JIGSAWS kinematics-only accuracy, step by step (users {', '.join(result['users'])})", "",
              f"`{result['command']}`", "",
@@ -138,12 +161,23 @@ def _markdown(result: dict) -> str:
         return rows
     for step in result["steps"]:
         kept = "kept in the recipe" if step["kept"] else "not kept: NA's causal accuracy did not rise"
+        gain = step.get("na_gain")
+        paired = "" if gain is None else (
+            f" NA minus the recipe before this step, paired by seed: {gain['difference']:+.1f} ± "
+            f"{gain['difference_std']:.1f} (95 % CI {gain['ci_low']:+.1f} to {gain['ci_high']:+.1f}; higher on "
+            f"{gain['positive']} / {gain['n']} seeds).")
         lines += [f"## {step['name']}: {step['change']}", "",
-                  f"TrainConfig: `{json.dumps(step['config'])}` ({kept}).", "", *table(step["summary"])]
+                  f"TrainConfig: `{json.dumps(step['config'])}` ({kept}).{paired}", "", *table(step["summary"])]
     if "recipe" in result:
         lines += [f"## The recipe (step {result['recipe']['step']}), every model", "",
                   f"TrainConfig: `{json.dumps(result['recipe']['config'])}`; StiseNet's budget is counted in "
                   "P1 updates, equal to the others'.", "", *table(result["recipe"]["summary"])]
+        for setting, pairs in result["recipe"].get("paired", {}).items():
+            lines += [f"Accuracy differences, paired by seed ({setting}):", "",
+                      "| difference | mean ± std | 95 % CI | seeds positive |", "|---|---|---|---|"]
+            lines += [f"| {name} | {d['difference']:+.1f} ± {d['difference_std']:.1f} | {d['ci_low']:+.1f} to "
+                      f"{d['ci_high']:+.1f} | {d['positive']} / {d['n']} |" for name, d in pairs.items()]
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -167,7 +201,7 @@ def main() -> None:
     result = {"users": [], "max_steps": args.max_steps, "seeds": seeds, "steps": [], "wall_s": 0.0, "workers": args.workers,
               "machine": f"{os.cpu_count()} CPU cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
               "command": "python experiments/jigsaws_accuracy.py " + " ".join(sys.argv[1:])}
-    best, best_step = -1.0, None
+    best, best_step, best_per_seed = -1.0, None, None
     for name, change, delta in STEPS:
         step_config = _merge(config, delta)
         if name not in chosen:
@@ -175,14 +209,18 @@ def main() -> None:
         runs = _evaluate_seeds(uri, out / name, step_config, MODELS, args.max_steps, seeds, args.workers, result)
         result["users"] = [s.split("=")[-1] for s in runs[0]["splits"]]
         summary = _summary(runs)
+        per_seed = _na_causal_accuracy(runs)
+        gain = paired_difference(per_seed, best_per_seed) if best_per_seed is not None and len(seeds) > 1 else None
         kept = summary["causal"]["na"]["accuracy"][0] > best
         if kept:
-            best, best_step, config = summary["causal"]["na"]["accuracy"][0], name, step_config
+            best, best_step, config, best_per_seed = summary["causal"]["na"]["accuracy"][0], name, step_config, per_seed
         result["steps"].append({"name": name, "change": change, "config": step_config, "kept": kept,
-                                "summary": summary})
+                                "summary": summary, "na_per_seed": per_seed, "na_gain": gain})
     if best_step is not None:  # the recipe: StiseNet too (the kept step's runs are reused)
         runs = _evaluate_seeds(uri, out / best_step, config, FINAL_MODELS, args.max_steps, seeds, args.workers, result)
         result["recipe"] = {"step": best_step, "config": config, "summary": _summary(runs)}
+        if len(seeds) > 1:
+            result["recipe"]["paired"] = _paired(runs)
     text = _markdown(result)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=1))

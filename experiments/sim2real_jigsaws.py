@@ -25,6 +25,9 @@ by seed (the same seed draws the same trials and data order for both), its std a
 
     python experiments/sim2real_jigsaws.py --jigsaws /path/to/JIGSAWS/Suturing --out runs/sim2real
 
+``--config FILE`` adds TrainConfig fields to RECIPE for every run (pretraining included), e.g.
+``{"model": {"n_kin": 64, "t_obs": 40}}``; ``--name`` names the result files it copies.
+
 ``--kin-frame camera`` adds ``"kin_frame": "camera"`` to the recipe: the simulated PSM kinematics
 are re-expressed in the endoscope's camera frame with JIGSAWS' apparent axis conventions
 (:func:`stisenet.windows.camera_frame_kinematics`; the simulator records the world frame, JIGSAWS
@@ -90,8 +93,14 @@ DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
 
 
 def _recipe(args) -> dict:
-    """RECIPE, with ``kin_frame`` where ``--kin-frame`` names another frame than the recorded one."""
-    return RECIPE if args.kin_frame == "recorded" else {**RECIPE, "kin_frame": args.kin_frame}
+    """RECIPE with ``--config``'s fields added (its ``model`` fields merged into RECIPE's), and ``kin_frame``
+    where ``--kin-frame`` names another frame than the recorded one."""
+    recipe = dict(RECIPE)
+    if args.config:
+        extra = json.loads(Path(args.config).read_text())
+        recipe |= {k: v for k, v in extra.items() if k != "model"}
+        recipe["model"] = {**RECIPE["model"], **extra.get("model", {})}
+    return recipe if args.kin_frame == "recorded" else {**recipe, "kin_frame": args.kin_frame}
 
 
 def _config(seed: int, recipe: dict, **fields) -> TrainConfig:
@@ -242,7 +251,24 @@ def main() -> None:
                     help="frame of the kinematics (TrainConfig.kin_frame, module notes; default: as recorded)")
     ap.add_argument("--measure", choices=("all", "users"), default="all",
                     help="all: the data-efficiency curve and the 1- and 2-user comparison; users: only the latter")
+    ap.add_argument("--config", help="JSON file of TrainConfig fields added to RECIPE for every run, pretraining "
+                    "included (its \"model\" fields merged into RECIPE's)")
+    ap.add_argument("--name", help="file name (without suffix) of the copies under experiments/results/ (default: "
+                    "sim2real_jigsaws, then -<kin-frame> unless recorded, then -users with --measure users)")
     args = ap.parse_args()
+    if args.config:
+        try:
+            extra = json.loads(Path(args.config).read_text())
+            if not isinstance(extra, dict) or not isinstance(extra.get("model", {}), dict):
+                raise ValueError("not a JSON object of TrainConfig fields")
+            _config(0, _recipe(args))  # TrainConfig's own checks, before any work
+        except (OSError, ValueError, TypeError) as e:
+            print(f"error: --config {args.config}: {e}; pass a JSON object of TrainConfig fields, e.g. "
+                  '{"model": {"t_obs": 40}}', file=sys.stderr)
+            raise SystemExit(2)
+    if args.name is not None and (not args.name or "/" in args.name or args.name.startswith(".")):
+        print(f"error: --name {args.name!r} is not a plain file name; pass e.g. sim2real_jigsaws-mine", file=sys.stderr)
+        raise SystemExit(2)
     if not Path(args.jigsaws, "kinematics").is_dir():
         print(f"error: --jigsaws {args.jigsaws} is not a JIGSAWS task folder (no kinematics/); pass your "
               f"copy's Suturing folder, or set STISE_JIGSAWS_SAMPLE to the folder that holds it", file=sys.stderr)
@@ -285,7 +311,7 @@ def main() -> None:
     text = _markdown(res)
     curves = _curves(res)
     results_dir = Path(__file__).parent / "results"
-    stem = "sim2real_jigsaws" + ("" if args.kin_frame == "recorded" else f"-{args.kin_frame}") + (
+    stem = args.name or "sim2real_jigsaws" + ("" if args.kin_frame == "recorded" else f"-{args.kin_frame}") + (
         "" if args.measure == "all" else f"-{args.measure}")
     for folder in (out, results_dir):
         (folder / ("results.json" if folder == out else f"{stem}.json")).write_text(json.dumps(res, indent=1))

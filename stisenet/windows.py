@@ -665,8 +665,9 @@ class WindowDataset(Dataset):
             raise ValueError(f"no trial has {what} at {spec.fps} Hz; use longer trials or a smaller t_obs")
 
     def state_counts(self, n_classes: int) -> torch.Tensor:
-        """(n_classes,) int64: labelled model frames per state over the trials (each frame once)."""
-        labels = torch.cat([seq["state"][seq["state"] >= 0] for seq in self.sequences])
+        """(n_classes,) int64: labelled model frames per state over the trials that give windows (each frame once)."""
+        used = sorted({i for i, _ in self.index})  # a trial too short for a window trains nothing
+        labels = torch.cat([self.sequences[i]["state"][self.sequences[i]["state"] >= 0] for i in used])
         return torch.bincount(labels, minlength=n_classes)[:n_classes]
 
     def __len__(self) -> int:

@@ -76,6 +76,12 @@ def test_evaluate_writes_both_tables_and_resumes(tmp_path):
     mtimes = [p.stat().st_mtime_ns for p in scores]
     evaluate(trials, splits, base, tmp_path, models=("na", "lstm", "tcn"), max_steps=40, progress=False)
     assert [p.stat().st_mtime_ns for p in scores] == mtimes  # finished runs are not redone
+    results = (tmp_path / "results.json").read_bytes()
+    changed = TrainConfig.from_dict({**base.to_dict(), "class_balance": 0.5})
+    with pytest.raises(ValueError, match=r"holds a run with another config \(differs in \['train'\]\); pass another "
+                                         r"--out, or delete that folder"):
+        evaluate(trials, splits, changed, tmp_path, models=("na", "lstm", "tcn"), max_steps=40, progress=False)
+    assert (tmp_path / "results.json").read_bytes() == results  # a finished run of another config is not reused
 
 
 def _check_per_split_rows(result, splits, out):

@@ -62,3 +62,12 @@ def test_bad_class_balance_is_named():
     for value in (-0.1, 1.5, "yes", True):
         with pytest.raises(ValueError, match=r"TrainConfig.class_balance is .*use an exponent in \[0, 1\]"):
             TrainConfig(class_balance=value)
+
+
+def test_a_trial_too_short_for_a_window_is_not_counted():
+    data = trials(range(2), n_frames=150) + trials([5], n_frames=15)  # 5 model frames: no 8-frame window
+    cfg = train_config(model=tiny_config(modalities="kin", variant="na"))
+    resolved = ResolvedRun.from_data(cfg, data, [], 1)
+    with_short = WindowDataset(data, resolved.spec, t_obs=8, stride=2)
+    without = WindowDataset(data[:2], resolved.spec, t_obs=8, stride=2)
+    assert torch.equal(with_short.state_counts(cfg.model.n_classes), without.state_counts(cfg.model.n_classes))
