@@ -3,7 +3,7 @@
 Every step adds one change to the recipe so far (the STEPS table below) and is
 measured with ``stise evaluate --protocol louo`` (leave one user out over the users the folder
 holds; on the sample B, C, D) for NA and the LSTM and TCN baselines, causal, with the same budget
-(``--max-steps`` predictor updates), for 3 seeds. The recipe, every step that raised NA's causal
+(``--max-steps`` predictor updates), for ``--seeds`` (default 0, 1, 2; the committed table has 10). The recipe, every step that raised NA's causal
 accuracy, is then scored for StiseNet too (its budget in P1 updates, so 6x the updates of NA
 under the 1:5 schedule). Every causal run is read both ways (``stise evaluate``): windowed, the
 paper's reading (table ``causal``), and streamed with its state carried over the whole trial
