@@ -125,21 +125,20 @@ def _summary(results: list[dict]) -> dict:
 PAIRS = (("na", "tcn"), ("na", "lstm"), ("stisenet", "na"), ("stisenet", "tcn"))
 
 
-def _paired(results: list[dict]) -> dict:
-    """setting -> "a − b" -> :func:`eval.seeds.paired_difference` of the split-mean accuracies, for PAIRS."""
+def _per_seed_accuracy(results: list[dict]) -> dict:
+    """setting -> model -> the split-mean accuracy of each seed's evaluation, in seed order."""
     acc: dict = {}
     for res in results:
         for t in res["tables"]:
             for row in t["rows"]:
                 acc.setdefault(t["setting"], {}).setdefault(row["model"], []).append(row["accuracy"])
+    return acc
+
+
+def _paired(results: list[dict]) -> dict:
+    """setting -> "a − b" -> :func:`eval.seeds.paired_difference` of the split-mean accuracies, for PAIRS."""
     return {setting: {f"{a} − {b}": paired_difference(by[a], by[b]) for a, b in PAIRS if a in by and b in by}
-            for setting, by in acc.items()}
-
-
-def _na_causal_accuracy(results: list[dict]) -> list[float]:
-    """NA's windowed causal accuracy (split mean) of each seed's evaluation, in seed order."""
-    return [next(row["accuracy"] for t in res["tables"] if t["setting"] == "causal"
-                 for row in t["rows"] if row["model"] == "na") for res in results]
+            for setting, by in _per_seed_accuracy(results).items()}
 
 
 def _markdown(result: dict) -> str:
@@ -209,7 +208,7 @@ def main() -> None:
         runs = _evaluate_seeds(uri, out / name, step_config, MODELS, args.max_steps, seeds, args.workers, result)
         result["users"] = [s.split("=")[-1] for s in runs[0]["splits"]]
         summary = _summary(runs)
-        per_seed = _na_causal_accuracy(runs)
+        per_seed = _per_seed_accuracy(runs)["causal"]["na"]
         gain = paired_difference(per_seed, best_per_seed) if best_per_seed is not None and len(seeds) > 1 else None
         kept = summary["causal"]["na"]["accuracy"][0] > best
         if kept:

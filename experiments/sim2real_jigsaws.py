@@ -97,9 +97,8 @@ DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
 def _recipe(args) -> dict:
     """RECIPE with ``--config``'s fields added (its ``model`` fields merged into RECIPE's), and ``kin_frame``
     where ``--kin-frame`` names another frame than the recorded one."""
-    recipe = dict(RECIPE)
-    if args.config:
-        extra = json.loads(Path(args.config).read_text())
+    recipe, extra = dict(RECIPE), args.config_fields
+    if extra:
         recipe |= {k: v for k, v in extra.items() if k != "model"}
         recipe["model"] = {**RECIPE["model"], **extra.get("model", {})}
     return recipe if args.kin_frame == "recorded" else {**recipe, "kin_frame": args.kin_frame}
@@ -148,8 +147,9 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
     users = sorted({t.meta["surgeon"] for t in trials})
     curve: dict = {"scratch": {}, "sim-pretrained": {}}
     by_users: dict = {"scratch": {}, "sim-pretrained": {}}
+    recipe = _recipe(args)
     for seed in _seeds(args):
-        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, _recipe(args))
+        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe)
         for name, start in (("scratch", None), ("sim-pretrained", pre)):
             for size in (SIZES if args.measure == "all" else ("all",)):
                 per_split = []
@@ -157,15 +157,13 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
                     pool = [t for t in trials if t.meta["surgeon"] != u]
                     test = [t for t in trials if t.meta["surgeon"] == u]
                     run = out / name / f"seed{seed}" / f"test-{u}" / f"n-{size}"
-                    per_split.append(_run(run, _subset(pool, size, seed), test, args.steps, seed, start,
-                                          _recipe(args)))
+                    per_split.append(_run(run, _subset(pool, size, seed), test, args.steps, seed, start, recipe))
                 curve[name].setdefault(str(size), []).append({m: np.mean([s[m] for s in per_split]) for m in METRICS})
             per_user = []
             for u in users:  # train on one user, test on the others
                 run = out / name / f"seed{seed}" / f"train-{u}"
                 per_user.append(_run(run, [t for t in trials if t.meta["surgeon"] == u],
-                                     [t for t in trials if t.meta["surgeon"] != u], args.steps, seed, start,
-                                     _recipe(args)))
+                                     [t for t in trials if t.meta["surgeon"] != u], args.steps, seed, start, recipe))
             by_users[name].setdefault("1", []).append({m: np.mean([s[m] for s in per_user]) for m in METRICS})
             by_users[name].setdefault(str(len(users) - 1), []).append(curve[name]["all"][-1])
     gains = {key: {k: mean_ci([p["accuracy"] - s["accuracy"] for p, s in zip(d["sim-pretrained"][k], d["scratch"][k])])
@@ -258,10 +256,11 @@ def main() -> None:
     ap.add_argument("--name", help="file name (without suffix) of the copies under experiments/results/ (default: "
                     "sim2real_jigsaws, then -<kin-frame> unless recorded, then -users with --measure users)")
     args = ap.parse_args()
+    args.config_fields = None  # --config's fields, read once
     if args.config:
         try:
-            extra = json.loads(Path(args.config).read_text())
-            if not isinstance(extra, dict) or not isinstance(extra.get("model", {}), dict):
+            args.config_fields = json.loads(Path(args.config).read_text())
+            if not isinstance(args.config_fields, dict) or not isinstance(args.config_fields.get("model", {}), dict):
                 raise ValueError("not a JSON object of TrainConfig fields")
             _config(0, _recipe(args))  # TrainConfig's own checks, before any work
         except (OSError, ValueError, TypeError) as e:
