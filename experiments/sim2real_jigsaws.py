@@ -83,8 +83,9 @@ SIM_SPEC_CAMERA = SIM_SPEC | {"name": "sim2real-camera", "image": POSE_ONLY_IMAG
 #: experiments/results/jigsaws_accuracy.md that apply to the PSM-only inputs the simulator also records:
 #: causal centring and the kinematic augmentation, whose per-window gain and offset also stand for
 #: the workspace and scale differences between simulated and real trials). That table's later steps
-#: (a 64-wide kinematic LSTM, 4 s windows, class balance, learning rate 3e-3) are not in it: every
-#: committed sim2real result was measured without them; ``--config`` adds them.
+#: (a 64-wide kinematic LSTM, 4 s windows, class balance, learning rate 3e-3) are not in it: the
+#: committed sim2real results were measured without them, except sim2real_jigsaws-camera-users-recipe2,
+#: which adds them with ``--config experiments/configs/jigsaws-recipe-psm.json``.
 RECIPE = {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2, "model": {}}
 SIZES = (1, 2, 4, 8, "all")
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
