@@ -54,6 +54,8 @@ STEPS: list[tuple[str, str, dict]] = [
      "frequency", {"class_balance": 0.5}),
     ("lr", "learning rate 3e-3 instead of 1e-3 (the value that lifted every model in the simulated held-out-"
      "technique study, seeds-lr3.md)", {"model": {"lr": 3e-3}}),
+    ("all-arms-again", "every manipulator block again, on the recipe so far (the first try came before centring, "
+     "the wider extractor and augmentation; the baselines gained 7 to 11 points from it there)", {"kin_source": "all"}),
 ]
 #: Scored at every step / only at the last one.
 MODELS = ("na", "lstm", "tcn")
@@ -122,7 +124,7 @@ def _summary(results: list[dict]) -> dict:
 
 
 #: The recipe's paired comparisons (first minus second, seed by seed).
-PAIRS = (("na", "tcn"), ("na", "lstm"), ("stisenet", "na"), ("stisenet", "tcn"))
+PAIRS = (("na", "tcn"), ("na", "lstm"), ("stisenet", "na"), ("stisenet", "tcn"), ("stisenet", "lstm"))
 
 
 def _per_seed_accuracy(results: list[dict]) -> dict:
