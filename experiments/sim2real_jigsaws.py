@@ -59,6 +59,7 @@ import numpy as np
 
 from eval.metrics import score_trials
 from eval.seeds import mean_ci
+from jigsaws_accuracy import DEFAULT_JIGSAWS, _merge  # experiments/jigsaws_accuracy.py: a recipe plus fields, "model" merged
 from stisebench.cli import main as stise
 from stisebench.verbs_finetune import head_map
 from stisenet.config import StiseNetConfig
@@ -90,18 +91,11 @@ RECIPE = {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offse
 SIZES = (1, 2, 4, 8, "all")
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
-#: The JIGSAWS Suturing folder read when --jigsaws is not given.
-DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
-                                      Path(__file__).resolve().parents[1] / "data" / "jigsaws-sample"), "Suturing")
-
 
 def _recipe(args) -> dict:
     """RECIPE with ``--config``'s fields added (its ``model`` fields merged into RECIPE's), and ``kin_frame``
     where ``--kin-frame`` names another frame than the recorded one."""
-    recipe, extra = dict(RECIPE), args.config_fields
-    if extra:
-        recipe |= {k: v for k, v in extra.items() if k != "model"}
-        recipe["model"] = {**RECIPE["model"], **extra.get("model", {})}
+    recipe = _merge(RECIPE, args.config_fields or {})
     return recipe if args.kin_frame == "recorded" else {**recipe, "kin_frame": args.kin_frame}
 
 
