@@ -38,6 +38,7 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Sequence
 from dataclasses import replace
@@ -50,10 +51,36 @@ from eval.metrics import METRICS
 from eval.shift import default_reference
 from generators.fileio import atomic_write_text
 
-__all__ = ["SEED_AVERAGING", "evaluate_seeds", "mean_ci", "paired_difference", "summarise_seeds", "to_markdown"]
+__all__ = ["SEED_AVERAGING", "evaluate_seeds", "machine", "mean_ci", "paired_difference", "summarise_seeds", "to_markdown"]
 
 SEED_AVERAGING = ("per seed: per test trial, then mean over trials, then mean over splits; then mean ± std over "
                   "seeds, and the 95 % confidence interval of that mean (Student's t)")
+
+
+def machine() -> str:
+    """What ran an experiment, for its results: cores, CPU model, torch's CPU kernels and OMP_NUM_THREADS.
+
+    The same seed gives the same arrays on one machine, not across machines: torch's float kernels
+    differ with the CPU (AVX2 against AVX-512 code), and training amplifies the last bits, so runs
+    are paired by seed only within one results file, or between files made on the same machine.
+
+    Examples
+    --------
+    >>> machine().split(" ")[1:3]
+    ['CPU', 'cores']
+    """
+    import os
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                 if line.startswith("model name")]
+        model = names[0] if names else model
+    return (f"{os.cpu_count()} CPU cores ({model}, torch {torch.__version__} "
+            f"{torch.backends.cpu.get_cpu_capability()} kernels), OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
 
 
 def mean_ci(values: Sequence[float]) -> list[float]:

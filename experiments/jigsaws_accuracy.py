@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.seeds import paired_difference
+from eval.seeds import machine, paired_difference
 
 #: The JIGSAWS Suturing folder read when --jigsaws is not given.
 DEFAULT_JIGSAWS = Path(os.environ.get("STISE_JIGSAWS_SAMPLE",
@@ -200,7 +200,7 @@ def main() -> None:
     chosen = set(args.only.split(",")) if args.only else {name for name, *_ in STEPS}
     config: dict = {}
     result = {"users": [], "max_steps": args.max_steps, "seeds": seeds, "steps": [], "wall_s": 0.0, "workers": args.workers,
-              "machine": f"{os.cpu_count()} CPU cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
+              "machine": machine(),
               "command": "python experiments/jigsaws_accuracy.py " + " ".join(sys.argv[1:])}
     best, best_step, best_per_seed = -1.0, None, None
     for name, change, delta in STEPS:

@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
+from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +179,7 @@ def main() -> None:
     out, seeds = Path(args.out), [int(s) for s in args.seeds.split(",")]
     out.mkdir(parents=True, exist_ok=True)
     result = {"data": "invariance preset (every nuisance random)", "max_steps": args.max_steps, "seeds": seeds,
-              "search": [], "wall_s": 0.0, "machine": f"{os.cpu_count()} CPU cores",
+              "search": [], "wall_s": 0.0, "machine": machine(),
               "command": "python experiments/recipes.py " + " ".join(a for a in sys.argv[1:] if a != "--tables-only")}
     data = out / "data"
     start = time.perf_counter()

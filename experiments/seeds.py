@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import subprocess
 import sys
 import time
@@ -51,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.seeds import mean_ci  # [mean, std, 95 % half-width]; `stise evaluate --seeds` uses the same
+from eval.seeds import machine, mean_ci  # [mean, std, 95 % half-width]; `stise evaluate --seeds` uses the same
 from jigsaws_accuracy import _evaluate, _merge  # experiments/jigsaws_accuracy.py: one `stise evaluate` as a process
 from stisenet.config import RECIPES
 
@@ -191,7 +190,7 @@ def main() -> None:
     steps = args.max_steps or study["steps"]
     out.mkdir(parents=True, exist_ok=True)
     result = {"max_steps": steps, "seeds": seeds, "workers": args.workers, "wall_s": 0.0,
-              "machine": f"{os.cpu_count()} CPU cores", "command": "python experiments/seeds.py " + " ".join(sys.argv[1:])}
+              "machine": machine(), "command": "python experiments/seeds.py " + " ".join(sys.argv[1:])}
     if args.jigsaws:
         recipe = json.loads((Path(__file__).parent / "results" / "jigsaws_accuracy.json").read_text())["recipe"]
         config, uri = recipe["config"], f"jigsaws:{args.jigsaws}"

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
+from eval.seeds import machine
 from pathlib import Path
 
 from shift import _call, write_results  # experiments/shift.py: one stise-shift call, the tables and curves
@@ -47,7 +47,7 @@ def main() -> None:
     result = json.loads((out / "shift.json").read_text())
     version = json.loads((out / "test" / "nominal" / "dataset.json").read_text())["generator_version"]
     command = "python experiments/sensitivity.py " + " ".join(a for a in sys.argv[1:] if a != "--tables-only")
-    result.update(command=command, wall_s=round(wall, 1), machine=f"{os.cpu_count()} CPU cores",
+    result.update(command=command, wall_s=round(wall, 1), machine=machine(),
                   generator_version=version)
     n = sum(r["bites"] for r in result["sensitivity"])
     text = to_markdown(result).replace(

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
+from eval.seeds import machine
 from pathlib import Path
 
 from stisebench.cli import main as stise
@@ -125,7 +125,7 @@ def main() -> None:
     merged["sensitivity"] = sensitivity(merged)
     argv = [a for a in sys.argv[1:] if a != "--tables-only"]
     merged.update(command="python experiments/shift.py " + " ".join(argv), wall_s=round(wall, 1),
-                  machine=f"{os.cpu_count()} CPU cores")
+                  machine=machine())
     from eval.shift import to_markdown
 
     text = to_markdown(dict(merged, seeds=[f"{r}: {s}" for r, s in merged["seeds"].items()]))

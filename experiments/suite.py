@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import time
+from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +114,7 @@ def main() -> None:
     command = "python experiments/suite.py " + " ".join(sys.argv[1:])
     table = {"suite": manifest["name"], "version": manifest["version"], "sizes": manifest["sizes"],
              "reference": boards[0]["reference"], "command": command, "wall_s": walls,
-             "machine": f"{os.cpu_count()} CPU cores", "max_steps": args.max_steps, "seeds": seeds, "rows": rows}
+             "machine": machine(), "max_steps": args.max_steps, "seeds": seeds, "rows": rows}
 
     def pm(v, s, d):
         return "—" if v is None else f"{v:.{d}f}" + (f" ± {s:.{d}f}" if len(seeds) > 1 else "")

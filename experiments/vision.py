@@ -34,9 +34,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
+from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
@@ -154,7 +154,7 @@ def main() -> None:
     out, seeds = Path(args.out), [int(s) for s in args.seeds.split(",")]
     out.mkdir(parents=True, exist_ok=True)
     result = {"data": "invariance preset, nominal", "max_steps": args.max_steps, "seeds": seeds, "steps": [],
-              "wall_s": 0.0, "machine": f"{os.cpu_count()} CPU cores",
+              "wall_s": 0.0, "machine": machine(),
               "command": "python experiments/vision.py " + " ".join(sys.argv[1:])}
     spec, data, unet = out / "nominal.json", out / "data", out / "unet"
     spec.write_text(json.dumps(NOMINAL))
