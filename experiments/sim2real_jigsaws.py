@@ -8,6 +8,16 @@ layer from the pretrained run and maps its state read-out to the gestures throug
 map (``stise finetune --head map``). Scores: frame accuracy, edit, F1@{10,25,50} per test trial,
 then the mean over trials (``eval.metrics.score_trials``).
 
+``--models`` picks the models compared with scratch (default ``scratch,sim-pretrained``):
+``co-trained`` trains from scratch on the real trials mixed with the simulated ones, relabelled into
+the gestures through the same map (:func:`stisenet.transfer.to_vocabulary`), the real
+trials repeated so that about ``--real-share`` of the windows are real
+(:func:`stisenet.transfer.cotraining_mix`); it gets ``--steps`` / ``--real-share``
+updates, so that it samples as many real windows as the other models (the simulated updates, fewer
+than the pretraining's, come on top). ``scratch-long`` is the control for those extra updates: from
+scratch on the real trials alone with co-trained's update count; the row "co-trained - scratch-long"
+(paired by seed) is what the simulated trials add.
+
 Two measurements, each for seeds 0, 1, 2 (the seed draws the trial subset, the initialisation,
 the data order and the sim dataset's pretraining run):
 
@@ -18,10 +28,11 @@ the data order and the sim dataset's pretraining run):
   curve) and on 1 user (test on the other two), as mean ± std over seeds of the mean over splits.
 
 results.json also keeps every seed's accuracy (``per_seed_accuracy``: measure -> model -> point -> a
-list in seed order), so runs of two settings can be paired by seed. A "gain" row is sim-pretrained
-minus scratch accuracy: the difference of the means, then, paired seed
-by seed (the same seed draws the same trials and data order for both), its std and 95 % interval
-(:func:`eval.seeds.mean_ci`).
+list in seed order), so runs of two settings can be paired by seed. A "gain" row is a model's
+accuracy minus scratch's: the difference of the means, then, paired seed by seed (the same seed draws
+the same trials and data order for both), its std and 95 % interval (:func:`eval.seeds.mean_ci`);
+results.json keeps them as ``gains``: model (or "co-trained - scratch-long") -> measure -> point -> [mean,
+std, 95 % half-width].
 
     python experiments/sim2real_jigsaws.py --jigsaws /path/to/JIGSAWS/Suturing --out runs/sim2real
 
@@ -50,7 +61,6 @@ import argparse
 import contextlib
 import fcntl
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -58,10 +68,10 @@ from pathlib import Path
 import numpy as np
 
 from eval.metrics import score_trials
-from eval.seeds import mean_ci
+from eval.seeds import machine, mean_ci
 from jigsaws_accuracy import DEFAULT_JIGSAWS, _merge  # experiments/jigsaws_accuracy.py: a recipe plus fields, "model" merged
 from stisebench.cli import main as stise
-from stisebench.verbs_finetune import head_map
+from stisenet.transfer import cotraining_mix, head_map, to_vocabulary
 from stisenet.config import StiseNetConfig
 from stisenet.data import open_dataset
 from stisenet.run import load_run
@@ -89,6 +99,7 @@ SIM_SPEC_CAMERA = SIM_SPEC | {"name": "sim2real-camera", "image": POSE_ONLY_IMAG
 #: which adds them with ``--config experiments/configs/jigsaws-recipe-psm.json``.
 RECIPE = {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2, "model": {}}
 SIZES = (1, 2, 4, 8, "all")
+MODELS = ("scratch", "sim-pretrained", "co-trained", "scratch-long")
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
 
@@ -140,33 +151,59 @@ def _pretrain(out: Path, sim_trials, steps: int, seed: int, recipe: dict) -> Pat
 
 def _measure(args, out: Path, trials, sim_trials) -> dict:
     users = sorted({t.meta["surgeon"] for t in trials})
-    curve: dict = {"scratch": {}, "sim-pretrained": {}}
-    by_users: dict = {"scratch": {}, "sim-pretrained": {}}
+    curve: dict = {name: {} for name in args.models}
+    by_users: dict = {name: {} for name in args.models}
     recipe = _recipe(args)
+    sim_gestures = [to_vocabulary(t, list(trials[0].state_names)) for t in sim_trials] if "co-trained" in args.models else []
+    shares = []  # the real share every co-trained run reaches
+
+    def run(name: str, folder: Path, train_trials, test, seed: int, pre: Path | None) -> dict:
+        if name == "scratch-long":
+            return _run(folder, train_trials, test, round(args.steps / args.real_share), seed, None, recipe)
+        if name != "co-trained":
+            return _run(folder, train_trials, test, args.steps, seed, pre if name == "sim-pretrained" else None, recipe)
+        mixed, share = cotraining_mix(train_trials, sim_gestures, args.real_share)
+        shares.append(share)
+        return _run(folder, mixed, test, round(args.steps / args.real_share), seed, None, recipe)
+
     for seed in _seeds(args):
-        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe)
-        for name, start in (("scratch", None), ("sim-pretrained", pre)):
+        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe) if "sim-pretrained" in args.models else None
+        for name in args.models:
             for size in (SIZES if args.measure == "all" else ("all",)):
                 per_split = []
                 for u in users:
                     pool = [t for t in trials if t.meta["surgeon"] != u]
                     test = [t for t in trials if t.meta["surgeon"] == u]
-                    run = out / name / f"seed{seed}" / f"test-{u}" / f"n-{size}"
-                    per_split.append(_run(run, _subset(pool, size, seed), test, args.steps, seed, start, recipe))
+                    folder = out / name / f"seed{seed}" / f"test-{u}" / f"n-{size}"
+                    per_split.append(run(name, folder, _subset(pool, size, seed), test, seed, pre))
                 curve[name].setdefault(str(size), []).append({m: np.mean([s[m] for s in per_split]) for m in METRICS})
             per_user = []
             for u in users:  # train on one user, test on the others
-                run = out / name / f"seed{seed}" / f"train-{u}"
-                per_user.append(_run(run, [t for t in trials if t.meta["surgeon"] == u],
-                                     [t for t in trials if t.meta["surgeon"] != u], args.steps, seed, start, recipe))
+                folder = out / name / f"seed{seed}" / f"train-{u}"
+                per_user.append(run(name, folder, [t for t in trials if t.meta["surgeon"] == u],
+                                    [t for t in trials if t.meta["surgeon"] != u], seed, pre))
             by_users[name].setdefault("1", []).append({m: np.mean([s[m] for s in per_user]) for m in METRICS})
             by_users[name].setdefault(str(len(users) - 1), []).append(curve[name]["all"][-1])
-    gains = {key: {k: mean_ci([p["accuracy"] - s["accuracy"] for p, s in zip(d["sim-pretrained"][k], d["scratch"][k])])
-                   for k in d["scratch"]} for key, d in (("curve", curve), ("by_users", by_users))}
+    gains = {_gain_label(name, ref): {key: {k: mean_ci([p["accuracy"] - s["accuracy"] for p, s in zip(d[name][k], d[ref][k])])
+                                            for k in d["scratch"]} for key, d in (("curve", curve), ("by_users", by_users))}
+             for name, ref in _pairs(args.models)}
     per_seed = {key: {n: {k: [round(float(c["accuracy"]), 2) for c in v] for k, v in by_model.items()}
                       for n, by_model in d.items()} for key, d in (("curve", curve), ("by_users", by_users))}
-    return {"users": users, "curve": _summarise(curve), "by_users": _summarise(by_users), "gains": gains,
-            "per_seed_accuracy": per_seed}
+    res = {"users": users, "models": list(args.models), "curve": _summarise(curve), "by_users": _summarise(by_users),
+           "gains": gains, "per_seed_accuracy": per_seed}
+    if shares:
+        res["real_share_reached"] = [round(min(shares), 3), round(max(shares), 3)]
+    return res
+
+
+def _pairs(models) -> list[tuple[str, str]]:
+    """(model, reference) of every gain row: each model against scratch, and co-trained against scratch-long."""
+    extra = [("co-trained", "scratch-long")] if {"co-trained", "scratch-long"} <= set(models) else []
+    return [(name, "scratch") for name in models[1:]] + extra
+
+
+def _gain_label(name: str, ref: str) -> str:
+    return name if ref == "scratch" else f"{name} - {ref}"
 
 
 @contextlib.contextmanager
@@ -190,28 +227,39 @@ def _summarise(cells: dict) -> dict:
 
 
 def _markdown(res: dict) -> str:
-    lines = [f"# Sim-pretraining vs scratch on JIGSAWS (users {', '.join(res['users'])})", "",
+    models = res["models"]
+    sim = (f"{res['n_sim_trials']} simulated trials (generator {res['generator_version']}, PSM kinematics "
+           f"{'relative to the endoscope' if res['recipe'].get('kin_frame') == 'camera' else 'in the world frame'})")
+    lines = [f"# {' and '.join(models[1:]).capitalize()} vs scratch on JIGSAWS (users {', '.join(res['users'])})", "",
              f"`{res['command']}`", "",
              f"Kinematics-only NA, causal, both PSMs, recipe `{json.dumps(res['recipe'])}`; {res['steps']} updates on "
-             f"real data per run (the same from scratch and when fine-tuning); pretraining {res['pretrain_steps']} "
-             f"updates on {res['n_sim_trials']} simulated trials (generator {res['generator_version']}, PSM kinematics "
-             f"{'relative to the endoscope' if res['recipe'].get('kin_frame') == 'camera' else 'in the world frame'}). "
-             f"Seeds {list(range(res['seeds']))}: mean ± std over seeds; gains paired by seed. Wall time {res['wall_s'] / 60:.1f} min, summed over its calls, "
+             f"real data per run (the same from scratch and when fine-tuning); "
+             + (f"pretraining {res['pretrain_steps']} updates on {sim}. " if "sim-pretrained" in models
+                else f"the simulated data: {sim}. ")
+             + (f"Co-trained: {res['cotrain_steps']} updates on the real trials mixed with the simulated ones, "
+                f"relabelled into gestures, at a real share of {res['real_share']} (reached: "
+                f"{res['real_share_reached'][0]:.2f} to {res['real_share_reached'][1]:.2f} of the trial seconds). "
+                if "co-trained" in models else "")
+             + (f"Scratch-long: from scratch on the real trials alone, {res['cotrain_steps']} updates. "
+                if "scratch-long" in models else "")
+             + f"Seeds {list(range(res['seeds']))}: mean ± std over seeds; gains paired by seed. Wall time {res['wall_s'] / 60:.1f} min, summed over its calls, "
              f"on {res['machine']}.", ""]
     sections = (("Training users", "by_users", "users"), ("Data efficiency", "curve", "trials"))
     for title, key, label in sections[:1] if list(res["curve"]["scratch"]) == ["all"] else sections:
         lines += [f"## {title}", "", f"| {label} | model | accuracy | edit | F1@10 | F1@25 | F1@50 |",
                   "|---|---|---|---|---|---|---|"]
         for k in res[key]["scratch"]:
-            for name in ("scratch", "sim-pretrained"):
+            for name in models:
                 cell = res[key][name][k]
                 lines.append(f"| {k} | {name} | " + " | ".join(f"{cell[m][0]:.1f} ± {cell[m][1]:.1f}" for m in METRICS)
                              + " |")
-            gain = res[key]["sim-pretrained"][k]["accuracy"][0] - res[key]["scratch"][k]["accuracy"][0]
-            paired = res.get("gains", {}).get(key, {}).get(k)  # [mean, std, 95 % half-width] of the per-seed gains
-            interval = "" if paired is None or paired[2] is None else (
-                f" ± {paired[1]:.1f} (95 % CI {paired[0] - paired[2]:+.1f} to {paired[0] + paired[2]:+.1f})")
-            lines.append(f"| {k} | gain | {gain:+.1f}{interval} | | | | |")
+            for name, ref in _pairs(models):
+                gain = res[key][name][k]["accuracy"][0] - res[key][ref][k]["accuracy"][0]
+                paired = res["gains"][_gain_label(name, ref)][key][k]  # [mean, std, 95 % half-width] per seed
+                interval = "" if paired[2] is None else (
+                    f" ± {paired[1]:.1f} (95 % CI {paired[0] - paired[2]:+.1f} to {paired[0] + paired[2]:+.1f})")
+                label = f"gain, {name}" if ref == "scratch" else f"{name} − {ref}"
+                lines.append(f"| {k} | {label} | {gain:+.1f}{interval} | | | | |")
         lines.append("")
     return "\n".join(lines)
 
@@ -226,7 +274,7 @@ def _curves(res: dict) -> dict:
                         "x_log": True,
                         "series": [{"name": name, "x": x, "y": [res["curve"][name][k]["accuracy"][0] for k in sizes],
                                     "y_std": [res["curve"][name][k]["accuracy"][1] for k in sizes]}
-                                   for name in ("scratch", "sim-pretrained")]}]}
+                                   for name in res["models"]]}]}
 
 
 def main() -> None:
@@ -246,11 +294,24 @@ def main() -> None:
                     help="frame of the kinematics (TrainConfig.kin_frame, module notes; default: as recorded)")
     ap.add_argument("--measure", choices=("all", "users"), default="all",
                     help="all: the data-efficiency curve and the 1- and 2-user comparison; users: only the latter")
+    ap.add_argument("--models", default="scratch,sim-pretrained",
+                    help=f"comma-separated models, scratch first (of {', '.join(MODELS)}; module notes)")
+    ap.add_argument("--real-share", type=float, default=0.5,
+                    help="co-trained: the share of real windows in its training mix (default 0.5)")
     ap.add_argument("--config", help="JSON file of TrainConfig fields added to RECIPE for every run, pretraining "
                     "included (its \"model\" fields merged into RECIPE's)")
     ap.add_argument("--name", help="file name (without suffix) of the copies under experiments/results/ (default: "
                     "sim2real_jigsaws, then -<kin-frame> unless recorded, then -users with --measure users)")
     args = ap.parse_args()
+    args.models = [m.strip() for m in args.models.split(",") if m.strip()]
+    if not args.models or args.models[0] != "scratch" or len(set(args.models)) != len(args.models) or \
+            not set(args.models) <= set(MODELS):
+        print(f"error: --models {','.join(args.models)!r}: list distinct models of {', '.join(MODELS)}, scratch first, "
+              "e.g. scratch,co-trained", file=sys.stderr)
+        raise SystemExit(2)
+    if not 0 < args.real_share < 1:
+        print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)
+        raise SystemExit(2)
     args.config_fields = None  # --config's fields, read once
     if args.config:
         try:
@@ -272,12 +333,15 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     setup = {"recipe": _recipe(args), "steps": args.steps, "pretrain_steps": args.pretrain_steps, "sim": args.sim}
+    if {"co-trained", "scratch-long"} & set(args.models):
+        setup["real_share"] = args.real_share
     stored = out / "setup.json"
-    if stored.exists() and json.loads(stored.read_text()) != setup:
+    before = json.loads(stored.read_text()) if stored.exists() else {}
+    if any(before[k] != v for k, v in setup.items() if k in before):  # a key only one side has: runs it never made
         print(f"error: {out} holds runs of another setup ({stored.read_text().strip()}); pass another --out or "
               "the same recipe and budgets", file=sys.stderr)
         raise SystemExit(2)
-    stored.write_text(json.dumps(setup))
+    stored.write_text(json.dumps(before | setup))
     start = time.perf_counter()
     sim_dir = Path(args.sim) if args.sim else out / "sim"
     if not args.sim:
@@ -298,11 +362,13 @@ def main() -> None:
         print(f"seeds {args.only_seeds} done; rerun without --only-seeds to write the results")
         return
     users = res["users"]
+    if {"co-trained", "scratch-long"} & set(args.models):
+        res |= {"real_share": args.real_share, "cotrain_steps": round(args.steps / args.real_share)}
     res |= {"steps": args.steps, "pretrain_steps": args.pretrain_steps, "seeds": args.seeds, "recipe": _recipe(args),
             "n_sim_trials": len(sim), "generator_version": json.loads((sim_dir / "dataset.json").read_text())
             .get("generator_version"), "n_train_trials_all": min(sum(t.meta["surgeon"] != u for t in trials) for u in users),
             "command": "python experiments/sim2real_jigsaws.py " + " ".join(sys.argv[1:]),
-            "machine": f"{os.cpu_count()} CPU cores, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"}
+            "machine": machine()}
     res["wall_s"] = wall
     text = _markdown(res)
     curves = _curves(res)

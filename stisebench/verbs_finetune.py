@@ -24,6 +24,7 @@ import json
 from pathlib import Path
 
 from stisebench.common import CliError, load_config
+from stisenet.transfer import head_map
 
 
 def add_finetune(sub) -> None:
@@ -37,17 +38,6 @@ def add_finetune(sub) -> None:
                    help="read-out initialisation when the state vocabularies differ (default map)")
     p.add_argument("--freeze", metavar="LIST", help="comma-separated P1 modules to keep fixed, e.g. extractors.kin")
     p.set_defaults(func=run_finetune)
-
-
-def head_map(source_names: list[str], target_names: list[str]) -> dict[str, list[int]]:
-    """Target class -> source classes, through the native -> JIGSAWS state map (codes first in the names)."""
-    from generators.states import BY_CODE
-
-    src = [n.split()[0] for n in source_names]
-    tgt = [n.split()[0] for n in target_names]
-    if all(c in BY_CODE for c in src):  # native states -> their JIGSAWS gesture
-        src = [BY_CODE[c].jigsaws or "" for c in src]
-    return {str(t): [i for i, c in enumerate(src) if c == code] for t, code in enumerate(tgt)}
 
 
 def run_finetune(args) -> int:

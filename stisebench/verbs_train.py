@@ -8,7 +8,7 @@
                 [--unet UNET.pt | --pretrain-unet-steps N] [--freeze-vis-trunk]
                 [--clusters CLUSTERS.json] [--train-split train] [--val-split val]
                 [--seed N] [--batch-size N] [--image-size S] [--num-workers N] [--kin-source psm|all]
-                [--kin-frame recorded|camera] [--no-progress]
+                [--kin-frame recorded|camera] [--cotrain URI [--real-share F]] [--no-progress]
 
 Every check and every resolved setting is :func:`stisenet.plan.plan_training`'s (the flags are
 its arguments); this verb parses the flags, calls it, runs the plan and prints the outcome.
@@ -17,6 +17,12 @@ Data. A dataset of ours trains on its split ``train`` (``--train-split``) and va
 ``val`` when that split has episodes (``--val-split`` names another, ``--val-split none``
 switches validation off). ``jigsaws:PATH`` trains on every trial of the task folder, without
 validation (JIGSAWS has no stored splits; evaluation protocols live in ``eval``).
+
+Co-training. ``--cotrain URI`` trains on a second dataset's trials (all its splits) beside the
+training trials, relabelled into their state vocabulary through the native -> JIGSAWS map (states
+with no gesture are left unlabelled), the training trials repeated so that about
+``--real-share`` (default 0.5) of the windows are theirs; ``train.config.json`` records the share
+reached. At a share of 0.5, ``--max-steps`` twice a run's budget gives it as many real windows.
 
 Modalities. Default: ``vis,kin,evt`` for a dataset of ours with images, ``kin,evt`` without,
 ``kin`` for JIGSAWS (it logs no events). A modality the data lacks is an error. Images are
@@ -132,6 +138,11 @@ def add_train_arguments(p) -> None:
                    help=f"side of the model images (default: the data's, at most {MAX_IMAGE_SIZE})")
     p.add_argument("--num-workers", type=int, metavar="N", help="data loader worker processes")
     p.add_argument("--users", metavar="LIST", help="JIGSAWS users to train on, e.g. B,C (default: all)")
+    p.add_argument("--cotrain", metavar="URI",
+                   help="co-train: a second dataset (every split) trained on beside --data's training trials, "
+                        "relabelled into their states (simulated sutures beside JIGSAWS)")
+    p.add_argument("--real-share", type=float, metavar="F",
+                   help="with --cotrain: the share of windows drawn from --data's trials (default 0.5)")
     add_kin_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -168,8 +179,8 @@ def run_train(args, config: dict | None = None) -> int:
             clusters=args.clusters, train_split=args.train_split, val_split=args.val_split, seed=args.seed,
             batch_size=args.batch_size, image_size=args.image_size, num_workers=args.num_workers,
             users=getattr(args, "users", None), kin_source=args.kin_source, kin_frame=args.kin_frame,
-            budget_unit=args.budget_unit,
-            patience=args.patience, val_every=args.val_every, progress=not args.no_progress)
+            budget_unit=args.budget_unit, patience=args.patience, val_every=args.val_every,
+            cotrain=args.cotrain, real_share=args.real_share, progress=not args.no_progress)
     except PlanError as e:
         raise CliError(str(e)) from None
     result = plan.run(on_unet=_print_unet)
@@ -178,8 +189,11 @@ def run_train(args, config: dict | None = None) -> int:
     from stisenet.train import run_summary
 
     done = run_summary(plan.out)
-    summary = (f"run: {plan.out} ({done['updates']} updates, {done['p1_updates']} of them P1, "
-               f"{len(plan.train_trials)} training trials")
+    co = plan.resolved.get("cotrain")
+    trials = (f"{len(plan.train_trials)} training trials" if co is None else
+              f"{len(plan.train_trials) - co['trials']} training trials with {co['trials']} co-trained ones, "
+              f"real share {co['reached']:.2f}")
+    summary = f"run: {plan.out} ({done['updates']} updates, {done['p1_updates']} of them P1, {trials}"
     if result.last_val is not None:
         summary += f", val accuracy {result.last_val['accuracy']:.1f} % at step {result.last_val['step']}"
     if done["best_step"] is not None:

@@ -22,6 +22,10 @@ Resolution rules (the ``stise train`` documentation says the same in the user's 
 * U-Net: ``unet`` initialises the visual trunk from a trained U-Net (its ``unet.json`` gives
   ``vis_width``/``vis_depth`` unless the config sets them); ``pretrain_unet_steps`` plans a U-Net
   pre-training into ``OUT/unet.pt`` first;
+* co-training: ``cotrain`` names a second dataset whose trials train beside the data's own,
+  relabelled into its state vocabulary (:func:`stisenet.transfer.to_vocabulary`), the data's
+  training trials repeated so that about ``real_share`` (default 0.5) of the windows are theirs
+  (:func:`stisenet.transfer.cotraining_mix`); the plan records both and the share reached;
 * arguments win over the config; the config's ``"segmentation"`` object holds
   :class:`~stisenet.segmentation.SegmentationConfig` fields for the pre-training; a config
   holding a top-level ``"train"`` object (a run's ``train.config.json``) is read from that.
@@ -175,7 +179,8 @@ def plan_training(data: str | Path, out: str | Path, *, variant: str | None = No
                   seed: int | None = None, batch_size: int | None = None, image_size: int | None = None,
                   num_workers: int | None = None, users: str | None = None, kin_source: str | None = None,
                   kin_frame: str | None = None, budget_unit: str | None = None, patience: int | None = None,
-                  val_every: int | None = None, progress: bool = True) -> TrainingPlan:
+                  val_every: int | None = None, cotrain: str | Path | None = None, real_share: float | None = None,
+                  progress: bool = True) -> TrainingPlan:
     """Check a training call and resolve its settings, writing nothing (see the module notes).
 
     Parameters
@@ -189,7 +194,7 @@ def plan_training(data: str | Path, out: str | Path, *, variant: str | None = No
         SegmentationConfig fields), as read from ``config_source`` (named in messages).
     variant, causal, max_steps, device, modalities, unet, pretrain_unet_steps, freeze_vis_trunk, clusters, \
 train_split, val_split, seed, batch_size, image_size, num_workers, users, kin_source, kin_frame, budget_unit, \
-patience, val_every, progress
+patience, val_every, cotrain, real_share, progress
         As the ``stise train`` flags of the same names (``val_split="none"``: no validation;
         ``kin_source``: TrainConfig.kin_source, ``"psm"`` or ``"all"``; ``kin_frame``:
         TrainConfig.kin_frame, ``"recorded"`` or ``"camera"``; ``max_steps`` counts in
@@ -209,6 +214,11 @@ patience, val_every, progress
     out = Path(out)
     _check_out(out)
     source = _open(str(data), train_split, val_split, users)
+    cotrained = None
+    if cotrain is not None:
+        source, cotrained = _cotrain(source, str(cotrain), 0.5 if real_share is None else real_share)
+    elif real_share is not None:
+        raise PlanError("--real-share is co-training's share of real windows: give --cotrain DATA too, or drop it")
     model_cfg = _model_settings(model_cfg, source, modalities, variant, causal, config_source)
     unet_info = None
     if unet is not None or pretrain_unet_steps is not None:
@@ -247,6 +257,8 @@ patience, val_every, progress
         "clusters_file": str(Path(clusters).resolve()) if labels is not None else None,
         "max_steps": max_steps, "device": str(device), "progress": progress,
     }
+    if cotrained is not None:  # only then: the plans of runs without co-training stay as they were
+        resolved["cotrain"] = cotrained
     _check_run(out, resolved, train_config, source)
     return TrainingPlan(out, train_config, source.train, source.val, max_steps, device, pretrain, unet_path,
                         resolved, progress)
@@ -387,6 +399,31 @@ def _open_jigsaws(uri: str, val_split: str | None, users: str | None) -> _Source
     if not train:
         raise PlanError(f"--data {uri}: no JIGSAWS trials found there" + (f" for users {users}" if users else ""))
     return _Source("jigsaws", train, [], None, None, False, None)
+
+
+def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dict]:
+    """``source`` with ``uri``'s trials (every split) mixed into its training trials (see the module notes)."""
+    from dataclasses import replace
+
+    from stisenet.data import open_dataset
+    from stisenet.transfer import cotraining_mix, to_vocabulary
+
+    if not 0 < real_share < 1:
+        raise PlanError(f"--real-share {real_share}: give the share of real windows in (0, 1), e.g. 0.5")
+    try:
+        extra = list(open_dataset(uri))
+    except (ValueError, OSError, KeyError) as e:
+        raise PlanError(f"--cotrain {uri}: {_first_line(e)}") from None
+    if not extra:
+        raise PlanError(f"--cotrain {uri}: no trials")
+    names = list(source.train[0].state_names)
+    extra = [to_vocabulary(t, names) for t in extra]
+    if all((t.state < 0).all() for t in extra):
+        raise PlanError(f"--cotrain {uri}: none of its states maps into the data's ({names[0]} ...); "
+                        "co-train on data whose states the native -> JIGSAWS map relates")
+    mix, reached = cotraining_mix(source.train, extra, real_share)
+    record = {"data": uri, "real_share": real_share, "reached": round(reached, 4), "trials": len(extra)}
+    return replace(source, train=mix, masks=source.masks and all(t.has_mask for t in extra)), record
 
 
 def _model_settings(model_cfg: dict, source: _Source, modalities, variant, causal, where) -> dict:

@@ -1,13 +1,22 @@
-"""stise finetune: weights carried over, read-out mapped through the state map, freezing, errors."""
+"""stise finetune: weights carried over, read-out mapped through the state map, freezing, errors;
+the co-training helpers (relabelling through the state map, the real/sim mix)."""
 
+import doctest
+import json
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from generators.dataset import write_dataset
 from generators.spec import load_spec
 from stisebench.cli import main
-from stisebench.verbs_finetune import head_map
+from stisenet import transfer
+from stisenet.transfer import cotraining_mix, head_map, to_vocabulary
+from stisenet.data import open_dataset
 from stisenet.train import load_checkpoint
 
 
@@ -30,6 +39,57 @@ def test_head_map_follows_the_native_to_jigsaws_map():
     native = ["S1 reaching", "S2 positioning", "S3 pushing", "S4 pulling tissue", "S9 transfer"]
     m = head_map(native, ["G1", "G3", "G6", "G7"])
     assert m == {"0": [0], "1": [2, 3], "2": [4], "3": []}
+
+
+def test_doctests():
+    assert doctest.testmod(transfer, raise_on_error=False).failed == 0
+
+
+def test_to_vocabulary_relabels_simulated_trials_into_gestures(pretrained):
+    data, _ = pretrained
+    sim = open_dataset(data)[0]
+    gestures = [f"G{i}" for i in range(1, 16)]
+    mapped = to_vocabulary(sim, gestures)
+    codes = [n.split()[0] for n in sim.state_names]
+    # frame by frame: a state's gesture (generators.states' map), -1 for S11 and unlabelled frames
+    from generators.states import BY_CODE
+    want = [gestures.index(BY_CODE[codes[s]].jigsaws) if s >= 0 and BY_CODE[codes[s]].jigsaws else -1
+            for s in sim.state]
+    assert mapped.state.tolist() == want and mapped.state_names == gestures
+    assert mapped.kinematics is sim.kinematics and sim.state_names != gestures  # shared data; the original kept
+    unlabelled = to_vocabulary(sim, ["G15"])  # a vocabulary no state maps to: every frame unlabelled
+    assert (unlabelled.state == -1).all()
+
+
+def test_cotraining_mix_repeats_the_real_trials_to_the_share(pretrained):
+    data, _ = pretrained
+    trials = list(open_dataset(data))
+    real, extra = trials[:1], trials[1:]
+    seconds = [sum(t.n_frames / t.meta["fps"] for t in ts) for ts in (real, extra)]
+    for share in (0.2, 0.5, 0.8):
+        mix, got = cotraining_mix(real, extra, share)
+        repeat = len(mix) - len(extra)
+        assert mix[:repeat] == real * repeat and mix[repeat:] == extra and repeat >= 1
+        assert got == pytest.approx(repeat * seconds[0] / (repeat * seconds[0] + seconds[1]))
+        for r in (repeat - 1, repeat + 1):  # no other repeat count comes nearer the share
+            if r >= 1:
+                assert abs(r * seconds[0] / (r * seconds[0] + seconds[1]) - share) >= abs(got - share)
+    with pytest.raises(ValueError, match="real_share"):
+        cotraining_mix(real, extra, 1.0)
+    with pytest.raises(ValueError, match="real and extra"):
+        cotraining_mix([], extra, 0.5)
+
+
+@pytest.mark.parametrize("flags, message", [(["--models", "co-trained"], "scratch first"),
+                                            (["--models", "scratch,co-trained,co-trained"], "distinct"),
+                                            (["--models", "scratch,mixed"], "co-trained"),
+                                            (["--real-share", "1.2"], "in (0, 1)")])
+def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, message):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "experiments/sim2real_jigsaws.py", "--jigsaws", str(tmp_path),
+                           "--out", str(out), *flags], cwd=Path(__file__).parents[1], capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()
 
 
 def test_same_vocabulary_keeps_the_head_and_freezing_holds(pretrained, tmp_path):
@@ -72,3 +132,49 @@ def test_sim_pretrained_to_jigsaws_maps_the_read_out(pretrained, tmp_path, jigsa
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("M.head"))
     assert main(["finetune", "--pretrained", str(pre), "--data", f"jigsaws:{jigsaws_suturing}", "--users", "B",
                  "--max-steps", "5", "--out", str(out), "--no-progress"]) == 0
+
+
+def test_cotrain_mixes_relabelled_sim_trials_into_jigsaws(pretrained, tmp_path, jigsaws_suturing, capsys):
+    data, _ = pretrained
+    out = tmp_path / "co"
+    assert main(["train", "--data", f"jigsaws:{jigsaws_suturing}", "--users", "B", "--variant", "na",
+                 "--cotrain", str(data), "--real-share", "0.5", "--max-steps", "3", "--batch-size", "4",
+                 "--config", str(_short_windows(tmp_path)), "--out", str(out), "--no-progress"]) == 0
+    assert "co-trained ones, real share" in capsys.readouterr().out
+    plan = json.loads((out / "train.config.json").read_text())
+    sim, real = list(open_dataset(data)), list(open_dataset(f"jigsaws:{jigsaws_suturing}", where={"surgeon": ["B"]}))
+    repeat = (len(plan["trials"]["train"]) - len(sim)) // len(real)
+    assert plan["trials"]["train"] == [t.id for t in real] * repeat + [t.id for t in sim]
+    assert plan["cotrain"] == {"data": str(data), "real_share": 0.5, "trials": len(sim),
+                               "reached": pytest.approx(cotraining_mix(real, sim, 0.5)[1], abs=1e-4)}
+    run = json.loads((out / "config.json").read_text())
+    assert run["state_names"] == list(real[0].state_names)  # the gestures: the sim trials were relabelled
+
+
+def _short_windows(tmp_path):
+    path = tmp_path / "short.json"
+    path.write_text(json.dumps({"model": {"t_obs": 10}}))
+    return path
+
+
+def test_bad_cotrain_calls_write_nothing(pretrained, tmp_path, capsys):
+    data, _ = pretrained
+    for flags, message in ((["--real-share", "0.5"], "give --cotrain DATA"),
+                           (["--cotrain", str(tmp_path / "none")], "--cotrain"),
+                           (["--cotrain", str(data), "--real-share", "1.5"], "in (0, 1)")):
+        out = tmp_path / "run"
+        assert main(["train", "--data", str(data), "--variant", "na", "--modalities", "kin", "--max-steps", "1",
+                     "--out", str(out), "--no-progress", *flags]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_cotraining_on_data_of_one_vocabulary_keeps_the_labels(pretrained, tmp_path):
+    data, _ = pretrained
+    trials = list(open_dataset(data))
+    assert to_vocabulary(trials[0], list(trials[0].state_names)) is trials[0]
+    out = tmp_path / "same"
+    assert main(["train", "--data", str(data), "--variant", "na", "--modalities", "kin", "--max-steps", "2",
+                 "--batch-size", "4", "--cotrain", str(data), "--out", str(out), "--no-progress"]) == 0
+    plan = json.loads((out / "train.config.json").read_text())
+    assert plan["cotrain"]["trials"] == len(trials) and 0 < plan["cotrain"]["reached"] < 1
