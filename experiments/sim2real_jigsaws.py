@@ -230,7 +230,8 @@ def _markdown(res: dict) -> str:
     models = res["models"]
     sim = (f"{res['n_sim_trials']} simulated trials (generator {res['generator_version']}, PSM kinematics "
            f"{'relative to the endoscope' if res['recipe'].get('kin_frame') == 'camera' else 'in the world frame'})")
-    lines = [f"# {' and '.join(models[1:]).capitalize()} vs scratch on JIGSAWS (users {', '.join(res['users'])})", "",
+    title = f"{' and '.join(models[1:]).capitalize()} vs scratch" if models[1:] else "Scratch"
+    lines = [f"# {title} on JIGSAWS (users {', '.join(res['users'])})", "",
              f"`{res['command']}`", "",
              f"Kinematics-only NA, causal, both PSMs, recipe `{json.dumps(res['recipe'])}`; {res['steps']} updates on "
              f"real data per run (the same from scratch and when fine-tuning); "
@@ -304,10 +305,13 @@ def main() -> None:
                     "sim2real_jigsaws, then -<kin-frame> unless recorded, then -users with --measure users)")
     args = ap.parse_args()
     args.models = [m.strip() for m in args.models.split(",") if m.strip()]
-    if not args.models or args.models[0] != "scratch" or len(set(args.models)) != len(args.models) or \
-            not set(args.models) <= set(MODELS):
-        print(f"error: --models {','.join(args.models)!r}: list distinct models of {', '.join(MODELS)}, scratch first, "
-              "e.g. scratch,co-trained", file=sys.stderr)
+    wrong = next((why for bad, why in (
+        (not set(args.models) <= set(MODELS), f"{', '.join(sorted(set(args.models) - set(MODELS)))} is no model"),
+        (len(set(args.models)) != len(args.models), "a model is listed twice"),
+        (args.models[:1] != ["scratch"], "scratch must come first")) if bad), None)
+    if wrong:
+        print(f"error: --models {','.join(args.models)!r}: {wrong}; list models of {', '.join(MODELS)}, "
+              "scratch first, e.g. scratch,co-trained", file=sys.stderr)
         raise SystemExit(2)
     if not 0 < args.real_share < 1:
         print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)

@@ -20,9 +20,11 @@ validation (JIGSAWS has no stored splits; evaluation protocols live in ``eval``)
 
 Co-training. ``--cotrain URI`` trains on a second dataset's trials (all its splits) beside the
 training trials, relabelled into their state vocabulary through the native -> JIGSAWS map (states
-with no gesture are left unlabelled), the training trials repeated so that about
-``--real-share`` (default 0.5) of the windows are theirs; ``train.config.json`` records the share
-reached. At a share of 0.5, ``--max-steps`` twice a run's budget gives it as many real windows.
+with no gesture are left unlabelled), one side repeated so that about ``--real-share`` (default
+0.5) of the trial seconds, hence of the sampled windows, are the training trials';
+``train.config.json`` records the share reached and the repeat counts. At a share of 0.5, a run
+samples as many real windows as one without co-training when its ``--max-steps`` is twice the
+other's. ``stise finetune`` takes both flags too.
 
 Modalities. Default: ``vis,kin,evt`` for a dataset of ours with images, ``kin,evt`` without,
 ``kin`` for JIGSAWS (it logs no events). A modality the data lacks is an error. Images are
@@ -142,7 +144,7 @@ def add_train_arguments(p) -> None:
                    help="co-train: a second dataset (every split) trained on beside --data's training trials, "
                         "relabelled into their states (simulated sutures beside JIGSAWS)")
     p.add_argument("--real-share", type=float, metavar="F",
-                   help="with --cotrain: the share of windows drawn from --data's trials (default 0.5)")
+                   help="with --cotrain: the share of trial seconds (hence windows) that are --data's (default 0.5)")
     add_kin_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -191,8 +193,8 @@ def run_train(args, config: dict | None = None) -> int:
     done = run_summary(plan.out)
     co = plan.resolved.get("cotrain")
     trials = (f"{len(plan.train_trials)} training trials" if co is None else
-              f"{len(plan.train_trials) - co['trials']} training trials with {co['trials']} co-trained ones, "
-              f"real share {co['reached']:.2f}")
+              f"{len({t.id for t in plan.train_trials}) - co['trials']} training trials ×{co['repeats']['real']} "
+              f"with {co['trials']} co-trained ones ×{co['repeats']['cotrain']}, real share {co['reached']:.2f}")
     summary = f"run: {plan.out} ({done['updates']} updates, {done['p1_updates']} of them P1, {trials}"
     if result.last_val is not None:
         summary += f", val accuracy {result.last_val['accuracy']:.1f} % at step {result.last_val['step']}"

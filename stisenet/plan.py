@@ -24,8 +24,10 @@ Resolution rules (the ``stise train`` documentation says the same in the user's 
   pre-training into ``OUT/unet.pt`` first;
 * co-training: ``cotrain`` names a second dataset whose trials train beside the data's own,
   relabelled into its state vocabulary (:func:`stisenet.transfer.to_vocabulary`), the data's
-  training trials repeated so that about ``real_share`` (default 0.5) of the windows are theirs
-  (:func:`stisenet.transfer.cotraining_mix`); the plan records both and the share reached;
+  training trials or the co-trained ones repeated so that about ``real_share`` (default 0.5) of the
+  trial seconds, hence of the windows, are the data's (:func:`stisenet.transfer.cotraining_mix`);
+  the plan records the second dataset, the share reached and each side's repeat count, and names
+  the co-trained trials ``cotrain:ID``;
 * arguments win over the config; the config's ``"segmentation"`` object holds
   :class:`~stisenet.segmentation.SegmentationConfig` fields for the pre-training; a config
   holding a top-level ``"train"`` object (a run's ``train.config.json``) is read from that.
@@ -415,14 +417,18 @@ def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dic
     except (ValueError, OSError, KeyError) as e:
         raise PlanError(f"--cotrain {uri}: {_first_line(e)}") from None
     if not extra:
-        raise PlanError(f"--cotrain {uri}: no trials")
+        raise PlanError(f"--cotrain {uri}: no trials; co-train on a dataset that holds some")
     names = list(source.train[0].state_names)
-    extra = [to_vocabulary(t, names) for t in extra]
+    # renamed cotrain:ID, apart from the data's own ids (two datasets of ours share episode ids;
+    # cached visual features and cluster labels are keyed by trial id)
+    extra = [replace(to_vocabulary(t, names), id=f"cotrain:{t.id}") for t in extra]
     if all((t.state < 0).all() for t in extra):
         raise PlanError(f"--cotrain {uri}: none of its states maps into the data's ({names[0]} ...); "
                         "co-train on data whose states the native -> JIGSAWS map relates")
     mix, reached = cotraining_mix(source.train, extra, real_share)
-    record = {"data": uri, "real_share": real_share, "reached": round(reached, 4), "trials": len(extra)}
+    repeats = {side: sum(t is first for t in mix) for side, first in (("real", source.train[0]), ("cotrain", extra[0]))}
+    record = {"data": uri, "real_share": real_share, "reached": round(reached, 4), "trials": len(extra),
+              "repeats": repeats}
     return replace(source, train=mix, masks=source.masks and all(t.has_mask for t in extra)), record
 
 

@@ -61,28 +61,36 @@ def test_to_vocabulary_relabels_simulated_trials_into_gestures(pretrained):
     assert (unlabelled.state == -1).all()
 
 
-def test_cotraining_mix_repeats_the_real_trials_to_the_share(pretrained):
+def test_cotraining_mix_repeats_one_side_to_the_share(pretrained):
     data, _ = pretrained
     trials = list(open_dataset(data))
     real, extra = trials[:1], trials[1:]
     seconds = [sum(t.n_frames / t.meta["fps"] for t in ts) for ts in (real, extra)]
-    for share in (0.2, 0.5, 0.8):
-        mix, got = cotraining_mix(real, extra, share)
-        repeat = len(mix) - len(extra)
-        assert mix[:repeat] == real * repeat and mix[repeat:] == extra and repeat >= 1
-        assert got == pytest.approx(repeat * seconds[0] / (repeat * seconds[0] + seconds[1]))
-        for r in (repeat - 1, repeat + 1):  # no other repeat count comes nearer the share
-            if r >= 1:
-                assert abs(r * seconds[0] / (r * seconds[0] + seconds[1]) - share) >= abs(got - share)
+    natural = seconds[0] / sum(seconds)
+
+    def share(r_real, r_extra):
+        return r_real * seconds[0] / (r_real * seconds[0] + r_extra * seconds[1])
+
+    for wanted in (natural / 3, 0.5, 0.8, 0.95):  # below the trials' own share too: extra repeated
+        mix, got = cotraining_mix(real, extra, wanted)
+        r_real, r_extra = mix.count(real[0]), mix.count(extra[0])
+        assert mix == real * r_real + extra * r_extra and min(r_real, r_extra) == 1
+        assert (r_real == 1 or wanted > natural) and (r_extra == 1 or wanted < natural)
+        assert r_extra > 1 if wanted == natural / 3 else r_real > 1
+        assert got == pytest.approx(share(r_real, r_extra))
+        for other in ((r_real - 1, r_extra), (r_real + 1, r_extra), (r_real, r_extra - 1), (r_real, r_extra + 1)):
+            if min(other) >= 1 and (other[0] == 1 or other[1] == 1):  # no other count comes nearer the share
+                assert abs(share(*other) - wanted) >= abs(got - wanted)
     with pytest.raises(ValueError, match="real_share"):
         cotraining_mix(real, extra, 1.0)
     with pytest.raises(ValueError, match="real and extra"):
         cotraining_mix([], extra, 0.5)
 
 
-@pytest.mark.parametrize("flags, message", [(["--models", "co-trained"], "scratch first"),
-                                            (["--models", "scratch,co-trained,co-trained"], "distinct"),
-                                            (["--models", "scratch,mixed"], "co-trained"),
+@pytest.mark.parametrize("flags, message", [(["--models", "co-trained"], "scratch must come first"),
+                                            (["--models", ""], "scratch must come first"),
+                                            (["--models", "scratch,co-trained,co-trained"], "listed twice"),
+                                            (["--models", "scratch,mixed"], "mixed is no model"),
                                             (["--real-share", "1.2"], "in (0, 1)")])
 def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, message):
     out = tmp_path / "out"
@@ -140,13 +148,16 @@ def test_cotrain_mixes_relabelled_sim_trials_into_jigsaws(pretrained, tmp_path, 
     assert main(["train", "--data", f"jigsaws:{jigsaws_suturing}", "--users", "B", "--variant", "na",
                  "--cotrain", str(data), "--real-share", "0.5", "--max-steps", "3", "--batch-size", "4",
                  "--config", str(_short_windows(tmp_path)), "--out", str(out), "--no-progress"]) == 0
-    assert "co-trained ones, real share" in capsys.readouterr().out
-    plan = json.loads((out / "train.config.json").read_text())
     sim, real = list(open_dataset(data)), list(open_dataset(f"jigsaws:{jigsaws_suturing}", where={"surgeon": ["B"]}))
-    repeat = (len(plan["trials"]["train"]) - len(sim)) // len(real)
-    assert plan["trials"]["train"] == [t.id for t in real] * repeat + [t.id for t in sim]
+    mix, reached = cotraining_mix(real, sim, 0.5)
+    r_real, r_sim = mix.count(real[0]), mix.count(sim[0])  # the short tiny sutures: the sim side repeated
+    assert f"{len(real)} training trials ×{r_real} with {len(sim)} co-trained ones ×{r_sim}, real share" \
+        in capsys.readouterr().out
+    plan = json.loads((out / "train.config.json").read_text())
+    assert plan["trials"]["train"] == [t.id for t in real] * r_real + [f"cotrain:{t.id}" for t in sim] * r_sim
     assert plan["cotrain"] == {"data": str(data), "real_share": 0.5, "trials": len(sim),
-                               "reached": pytest.approx(cotraining_mix(real, sim, 0.5)[1], abs=1e-4)}
+                               "reached": pytest.approx(reached, abs=1e-4),
+                               "repeats": {"real": r_real, "cotrain": r_sim}}
     run = json.loads((out / "config.json").read_text())
     assert run["state_names"] == list(real[0].state_names)  # the gestures: the sim trials were relabelled
 
@@ -178,3 +189,7 @@ def test_cotraining_on_data_of_one_vocabulary_keeps_the_labels(pretrained, tmp_p
                  "--batch-size", "4", "--cotrain", str(data), "--out", str(out), "--no-progress"]) == 0
     plan = json.loads((out / "train.config.json").read_text())
     assert plan["cotrain"]["trials"] == len(trials) and 0 < plan["cotrain"]["reached"] < 1
+    own = plan["trials"]["train"]
+    assert [i for i in own if i.startswith("cotrain:")] == [f"cotrain:{t.id}" for t in trials]  # apart from --data's
+    run = json.loads((out / "config.json").read_text())
+    assert run["state_names"] == list(trials[0].state_names)
