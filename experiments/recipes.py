@@ -33,11 +33,11 @@ import argparse
 import json
 import sys
 import time
-from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
 
+from eval.seeds import machine
 from stisebench.cli import main as stise
 from stisenet.config import RECIPES
 

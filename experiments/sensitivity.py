@@ -20,9 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from eval.seeds import machine
 from pathlib import Path
 
+from eval.seeds import machine
 from shift import _call, write_results  # experiments/shift.py: one stise-shift call, the tables and curves
 
 

@@ -26,9 +26,9 @@ import argparse
 import json
 import sys
 import time
-from eval.seeds import machine
 from pathlib import Path
 
+from eval.seeds import machine
 from stisebench.cli import main as stise
 
 RESULTS = Path(__file__).parent / "results"

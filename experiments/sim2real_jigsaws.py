@@ -159,12 +159,12 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
 
     def run(name: str, folder: Path, train_trials, test, seed: int, pre: Path | None) -> dict:
         if name == "scratch-long":
-            return _run(folder, train_trials, test, round(args.steps / args.real_share), seed, None, recipe)
+            return _run(folder, train_trials, test, args.cotrain_steps, seed, None, recipe)
         if name != "co-trained":
             return _run(folder, train_trials, test, args.steps, seed, pre if name == "sim-pretrained" else None, recipe)
         mixed, share = cotraining_mix(train_trials, sim_gestures, args.real_share)
         shares.append(share)
-        return _run(folder, mixed, test, round(args.steps / args.real_share), seed, None, recipe)
+        return _run(folder, mixed, test, args.cotrain_steps, seed, None, recipe)
 
     for seed in _seeds(args):
         pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe) if "sim-pretrained" in args.models else None
@@ -316,6 +316,7 @@ def main() -> None:
     if not 0 < args.real_share < 1:
         print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)
         raise SystemExit(2)
+    args.cotrain_steps = round(args.steps / args.real_share)  # co-trained's and scratch-long's: as many real windows
     args.config_fields = None  # --config's fields, read once
     if args.config:
         try:
@@ -367,7 +368,7 @@ def main() -> None:
         return
     users = res["users"]
     if {"co-trained", "scratch-long"} & set(args.models):
-        res |= {"real_share": args.real_share, "cotrain_steps": round(args.steps / args.real_share)}
+        res |= {"real_share": args.real_share, "cotrain_steps": args.cotrain_steps}
     res |= {"steps": args.steps, "pretrain_steps": args.pretrain_steps, "seeds": args.seeds, "recipe": _recipe(args),
             "n_sim_trials": len(sim), "generator_version": json.loads((sim_dir / "dataset.json").read_text())
             .get("generator_version"), "n_train_trials_all": min(sum(t.meta["surgeon"] != u for t in trials) for u in users),

@@ -22,11 +22,11 @@ import json
 import shutil
 import sys
 import time
-from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
 
+from eval.seeds import machine
 from stisebench.cli import main as stise
 
 RESULTS = Path(__file__).parent / "results"

@@ -36,11 +36,11 @@ import dataclasses
 import json
 import sys
 import time
-from eval.seeds import machine
 from pathlib import Path
 
 import numpy as np
 
+from eval.seeds import machine
 from stisebench.cli import main as stise
 
 #: (name, what changes, StiseNetConfig fields added to the model so far, budget multiplier).

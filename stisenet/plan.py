@@ -220,7 +220,7 @@ patience, val_every, cotrain, real_share, progress
     if cotrain is not None:
         source, cotrained = _cotrain(source, str(cotrain), 0.5 if real_share is None else real_share)
     elif real_share is not None:
-        raise PlanError("--real-share is co-training's share of real windows: give --cotrain DATA too, or drop it")
+        raise PlanError("--real-share is co-training's real share: give --cotrain DATA too, or drop it")
     model_cfg = _model_settings(model_cfg, source, modalities, variant, causal, config_source)
     unet_info = None
     if unet is not None or pretrain_unet_steps is not None:
@@ -411,7 +411,7 @@ def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dic
     from stisenet.transfer import cotraining_mix, to_vocabulary
 
     if not 0 < real_share < 1:
-        raise PlanError(f"--real-share {real_share}: give the share of real windows in (0, 1), e.g. 0.5")
+        raise PlanError(f"--real-share {real_share}: give the real share of the trial seconds in (0, 1), e.g. 0.5")
     try:
         extra = list(open_dataset(uri))
     except (ValueError, OSError, KeyError) as e:
