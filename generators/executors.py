@@ -156,6 +156,28 @@ def _step(current: Episode | None, waiting: Episode | None):
     return lines, lost, died
 
 
+def _start_worker(threads: int, parent: int) -> None:
+    """A pool worker's initializer: :func:`limit_threads`, and a watch that ends the worker when
+    its parent, process `parent`, is gone.
+
+    A parent killed outright (``kill PID``, SIGKILL, the out-of-memory killer) runs no clean-up,
+    and its pool's workers would otherwise go on, orphaned, holding their cores. What a worker
+    leaves half-written is never listed (the parent commits each episode's index line), and the
+    rerun generates it again.
+    """
+    import threading
+    import time
+
+    limit_threads(threads)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def run_local(jobs: list[EpisodeJob], workers: int) -> Iterator[dict]:
     """The index lines of `jobs` generated on this machine by `workers` processes, as they finish
     (in turn in this process for one worker)."""
@@ -167,7 +189,7 @@ def run_local(jobs: list[EpisodeJob], workers: int) -> Iterator[dict]:
 
     execution = ExecutionPlan.sharing(workers)
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=limit_threads, initargs=(execution.threads,)) as pool:
+                             initializer=_start_worker, initargs=(execution.threads, os.getpid())) as pool:
         futures = [pool.submit(generate_episode, *job, execution) for job in jobs]
         try:
             for fut in as_completed(futures):

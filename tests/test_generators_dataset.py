@@ -1,5 +1,6 @@
 """Dataset generation: format, reader, determinism, kill-and-resume, Ray, bad input."""
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -162,6 +163,18 @@ def _generate_cmd(out: Path, workers: int) -> list[str]:
             "--episodes-per-combination", "2", "--workers", str(workers), "--no-progress"]
 
 
+def _alive_in_group(pgid: int) -> list[int]:
+    """The live (not zombie) processes of process group `pgid`, from /proc."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after "pid (comm)": state, ppid, pgrp
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                alive.append(int(stat.parent.name))
+    return alive
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from Linux's /proc")
 def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     whole, broken = tmp_path / "whole", tmp_path / "broken"
@@ -173,8 +186,16 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
         if eps.exists() and any(not d.name.startswith(".") for d in eps.iterdir()):
             break
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
+    os.kill(proc.pid, signal.SIGKILL)  # the parent alone: no clean-up runs in it
     proc.wait()
+    try:  # its pool's workers (and their render servers) end on their own, soon after
+        deadline = time.time() + 20
+        while _alive_in_group(proc.pid) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not _alive_in_group(proc.pid), "workers outlived their killed parent"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
     listed = [json.loads(l)["id"] for l in (broken / "index.jsonl").read_text().splitlines()]
     for eid in listed:  # nothing half-written is ever listed
         assert (broken / "episodes" / eid / "meta.json").exists()
