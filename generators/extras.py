@@ -25,6 +25,7 @@ generators.extras.MissingExtra: no_such_module_here is not installed; pip instal
 from __future__ import annotations
 
 import importlib
+import sys
 from types import ModuleType
 
 __all__ = ["MissingExtra", "require"]
@@ -49,7 +50,13 @@ def require(module: str, extra: str, purpose: str | None = None) -> ModuleType:
         The stisebench extra that installs it.
     purpose : str, optional
         What needs it, for the end of the message (``"for stise view"``).
+
+    The import leaves torch's thread count as it was: importing umap would otherwise reset it to
+    one thread a core (numba starts OpenMP, whose thread count torch shares), so that the runs a
+    process trains after its first UMAP figure compute other floats than those before it.
     """
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as e:
@@ -57,3 +64,6 @@ def require(module: str, extra: str, purpose: str | None = None) -> ModuleType:
             raise  # the module is there but one of its own imports is missing
         why = f" ({purpose})" if purpose else ""
         raise MissingExtra(f"{module} is not installed; pip install stisebench[{extra}]{why}") from None
+    finally:  # importing umap (numba's OpenMP layer) sets the OpenMP threads that torch also uses
+        if threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)

@@ -43,9 +43,10 @@ def rng():
 
 @pytest.fixture(scope="module", autouse=True)
 def one_torch_thread():
-    """Each module starts with torch on one thread, as the modules' own ``set_num_threads(1)`` means: UMAP
-    (numba), run by earlier modules, resets OpenMP's thread count, and the kill-and-resume tests compare
-    this process's floats with those of a subprocess run with ``OMP_NUM_THREADS=1``."""
+    """Each module starts with torch on one thread, as the modules' own ``set_num_threads(1)`` means: the
+    kill-and-resume tests compare this process's floats with those of a subprocess run with
+    ``OMP_NUM_THREADS=1``, and a library that sets OpenMP's thread count (a bare ``import umap`` does;
+    ``generators.extras.require`` puts it back) must not carry over from an earlier module."""
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 

@@ -59,3 +59,21 @@ def test_require_is_an_import_error_and_a_value_error(without):
     with pytest.raises(ValueError, match=r"^ray is not installed; pip install stisebench\[ray\]$"):
         require("ray", "ray")
     assert require("json", "none").dumps([1]) == "[1]"
+
+
+def test_importing_umap_leaves_torchs_thread_count(tmp_path):
+    """Importing umap starts numba's OpenMP layer, which resets the OpenMP threads torch shares; through
+    ``require`` the count stays what the process set (the runs after a UMAP figure compute the same floats)."""
+    pytest.importorskip("umap")
+    import os
+    import subprocess
+
+    def threads_after(importing: str) -> int:
+        code = f"import torch; torch.set_num_threads(1); torch.get_num_threads(); {importing}; print(torch.get_num_threads())"
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+        return int(out.stdout.split()[-1])
+
+    assert threads_after("from generators.extras import require; require('umap', 'umap')") == 1
+    if (os.cpu_count() or 1) > 1:  # what it guards against: a bare import takes one thread a core
+        assert threads_after("import umap") > 1
