@@ -22,11 +22,16 @@ $(STAMP): pyproject.toml constraints.txt
 demo: setup
 	$(VENV)/bin/stise demo
 
+# The suite runs its modules on TEST_WORKERS processes (pytest-xdist; "auto": one a core), each module
+# whole on one of them, so its module-scoped fixtures are built once. TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= auto
+TEST_FLAGS   := -n $(TEST_WORKERS) --dist loadfile
+
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest $(TEST_FLAGS)
 
 test-all: setup
-	$(PY) -m pytest -m ''
+	$(PY) -m pytest $(TEST_FLAGS) -m ''
 
 bench: setup
 	$(PY) -m benchmarks --out benchmarks/results.json
