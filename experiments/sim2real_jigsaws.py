@@ -16,7 +16,10 @@ trials repeated so that about ``--real-share`` of the windows are real
 updates, so that it samples as many real windows as the other models (the simulated updates, fewer
 than the pretraining's, come on top). ``scratch-long`` is the control for those extra updates: from
 scratch on the real trials alone with co-trained's update count; the row "co-trained - scratch-long"
-(paired by seed) is what the simulated trials add.
+(paired by seed) is what the simulated trials add. ``pretrained-co-trained`` does both: it starts from
+the sim-pretrained weights (as ``sim-pretrained``) and is then co-trained (as ``co-trained``, the same
+mix and update count); its rows against scratch-long, co-trained and sim-pretrained, where those are
+run too, are what the pretraining and the co-training add to each other.
 
 Two measurements, each for seeds 0, 1, 2 (the seed draws the trial subset, the initialisation,
 the data order and the sim dataset's pretraining run):
@@ -99,7 +102,9 @@ SIM_SPEC_CAMERA = SIM_SPEC | {"name": "sim2real-camera", "image": POSE_ONLY_IMAG
 #: which adds them with ``--config experiments/configs/jigsaws-recipe-psm.json``.
 RECIPE = {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2, "model": {}}
 SIZES = (1, 2, 4, 8, "all")
-MODELS = ("scratch", "sim-pretrained", "co-trained", "scratch-long")
+MODELS = ("scratch", "sim-pretrained", "co-trained", "scratch-long", "pretrained-co-trained")
+PRETRAINED = ("sim-pretrained", "pretrained-co-trained")  # start from the sim-pretrained weights
+COTRAINED = ("co-trained", "pretrained-co-trained")  # train on the real trials mixed with the simulated ones
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
 
@@ -154,20 +159,22 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
     curve: dict = {name: {} for name in args.models}
     by_users: dict = {name: {} for name in args.models}
     recipe = _recipe(args)
-    sim_gestures = [to_vocabulary(t, list(trials[0].state_names)) for t in sim_trials] if "co-trained" in args.models else []
+    sim_gestures = ([to_vocabulary(t, list(trials[0].state_names)) for t in sim_trials]
+                    if set(COTRAINED) & set(args.models) else [])
     shares = []  # the real share every co-trained run reaches
 
     def run(name: str, folder: Path, train_trials, test, seed: int, pre: Path | None) -> dict:
         if name == "scratch-long":
             return _run(folder, train_trials, test, args.cotrain_steps, seed, None, recipe)
-        if name != "co-trained":
-            return _run(folder, train_trials, test, args.steps, seed, pre if name == "sim-pretrained" else None, recipe)
+        start = pre if name in PRETRAINED else None
+        if name not in COTRAINED:
+            return _run(folder, train_trials, test, args.steps, seed, start, recipe)
         mixed, share = cotraining_mix(train_trials, sim_gestures, args.real_share)
         shares.append(share)
-        return _run(folder, mixed, test, args.cotrain_steps, seed, None, recipe)
+        return _run(folder, mixed, test, args.cotrain_steps, seed, start, recipe)
 
     for seed in _seeds(args):
-        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe) if "sim-pretrained" in args.models else None
+        pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe) if set(PRETRAINED) & set(args.models) else None
         for name in args.models:
             for size in (SIZES if args.measure == "all" else ("all",)):
                 per_split = []
@@ -197,8 +204,11 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
 
 
 def _pairs(models) -> list[tuple[str, str]]:
-    """(model, reference) of every gain row: each model against scratch, and co-trained against scratch-long."""
-    extra = [("co-trained", "scratch-long")] if {"co-trained", "scratch-long"} <= set(models) else []
+    """(model, reference) of every gain row: each model against scratch, each co-trained model against
+    scratch-long (the update control), and pretrained-co-trained against co-trained and sim-pretrained."""
+    extra = [(name, ref) for name, ref in (("co-trained", "scratch-long"), ("pretrained-co-trained", "scratch-long"),
+                                           ("pretrained-co-trained", "co-trained"),
+                                           ("pretrained-co-trained", "sim-pretrained")) if {name, ref} <= set(models)]
     return [(name, "scratch") for name in models[1:]] + extra
 
 
@@ -230,17 +240,20 @@ def _markdown(res: dict) -> str:
     models = res["models"]
     sim = (f"{res['n_sim_trials']} simulated trials (generator {res['generator_version']}, PSM kinematics "
            f"{'relative to the endoscope' if res['recipe'].get('kin_frame') == 'camera' else 'in the world frame'})")
-    title = f"{' and '.join(models[1:]).capitalize()} vs scratch" if models[1:] else "Scratch"
+    others = models[1:]
+    title = (f"{', '.join(others[:-1]) + ' and ' if others[:-1] else ''}{others[-1]} vs scratch".capitalize()
+             if others else "Scratch")
     lines = [f"# {title} on JIGSAWS (users {', '.join(res['users'])})", "",
              f"`{res['command']}`", "",
              f"Kinematics-only NA, causal, both PSMs, recipe `{json.dumps(res['recipe'])}`; {res['steps']} updates on "
              f"real data per run (the same from scratch and when fine-tuning); "
-             + (f"pretraining {res['pretrain_steps']} updates on {sim}. " if "sim-pretrained" in models
+             + (f"pretraining {res['pretrain_steps']} updates on {sim}. " if set(PRETRAINED) & set(models)
                 else f"the simulated data: {sim}. ")
              + (f"Co-trained: {res['cotrain_steps']} updates on the real trials mixed with the simulated ones, "
                 f"relabelled into gestures, at a real share of {res['real_share']} (reached: "
-                f"{res['real_share_reached'][0]:.2f} to {res['real_share_reached'][1]:.2f} of the trial seconds). "
-                if "co-trained" in models else "")
+                f"{res['real_share_reached'][0]:.2f} to {res['real_share_reached'][1]:.2f} of the trial seconds)"
+                + ("; pretrained-co-trained the same, from the pretrained weights" if "pretrained-co-trained" in models
+                   else "") + ". " if set(COTRAINED) & set(models) else "")
              + (f"Scratch-long: from scratch on the real trials alone, {res['cotrain_steps']} updates. "
                 if "scratch-long" in models else "")
              + f"Seeds {list(range(res['seeds']))}: mean ± std over seeds; gains paired by seed. Wall time {res['wall_s'] / 60:.1f} min, summed over its calls, "
@@ -338,7 +351,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     setup = {"recipe": _recipe(args), "steps": args.steps, "pretrain_steps": args.pretrain_steps, "sim": args.sim}
-    if {"co-trained", "scratch-long"} & set(args.models):
+    if {*COTRAINED, "scratch-long"} & set(args.models):
         setup["real_share"] = args.real_share
     stored = out / "setup.json"
     before = json.loads(stored.read_text()) if stored.exists() else {}
@@ -367,7 +380,7 @@ def main() -> None:
         print(f"seeds {args.only_seeds} done; rerun without --only-seeds to write the results")
         return
     users = res["users"]
-    if {"co-trained", "scratch-long"} & set(args.models):
+    if {*COTRAINED, "scratch-long"} & set(args.models):
         res |= {"real_share": args.real_share, "cotrain_steps": args.cotrain_steps}
     res |= {"steps": args.steps, "pretrain_steps": args.pretrain_steps, "seeds": args.seeds, "recipe": _recipe(args),
             "n_sim_trials": len(sim), "generator_version": json.loads((sim_dir / "dataset.json").read_text())
