@@ -204,7 +204,7 @@ def _check_arguments(models, settings, predictors: dict, budget_unit: str, val_f
 def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path, *, models=MODELS,
              settings=tuple(SETTINGS), max_steps: int = 500, budget_unit: str = "p1", val_fraction: float = 0.0,
              device: str = "cpu", progress: bool = True, protocol: str = "",
-             predictors: Mapping[str, Any] | None = None) -> dict:
+             predictors: Mapping[str, Any] | None = None, cotrain: Mapping[str, Any] | None = None) -> dict:
     """Train every (split, model, setting), score outside predictors, and write the tables; rerunning resumes.
 
     Parameters
@@ -232,6 +232,14 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
         ``causal = True``, else to ``non-causal`` (docs/predictors.md). Outside models are scored
         before the split's runs train, so a bad one stops the evaluation early; their scores are
         not cached.
+    cotrain : mapping, optional
+        Co-training inside every split: ``{"data": URI, "trials": [Trial, ...], "real_share": F}``,
+        the trials already relabelled into the data's states
+        (:func:`stisenet.plan.cotraining_trials`). Each run of this project's models trains on its
+        split's training trials mixed with them, one side repeated so that about F of the trial
+        seconds are the split's (:func:`stisenet.transfer.cotraining_mix`); validation and test
+        trials stay the split's own, and outside models get the split's trials alone. results.json
+        records ``cotrain``: the data, the share asked for and the range reached over the splits.
 
     Returns
     -------
@@ -249,12 +257,19 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     runs = []
     carved = [hold_out_validation(split, val_fraction, base_config.seed) if val_fraction > 0 else (split, ())
               for split in splits]  # before any training: a split too small to validate on stops here
+    reached = []  # the real share of every split's co-training mix
     for split, val_ids in carved:
         sets = [[by_id[i] for i in ids] for ids in (split.train_ids, val_ids, split.test_ids)]
         for name, factory in predictors.items():
             predictor = _outside_predictor(factory, sets[0], name)
             setting = "causal" if getattr(predictor, "causal", False) else "non-causal"
             scores.setdefault((setting, name), []).append(score_predictor(predictor, sets[2], name))
+        if cotrain is not None:
+            from stisenet.transfer import cotraining_mix
+
+            mix, share = cotraining_mix(sets[0], list(cotrain["trials"]), cotrain["real_share"])
+            sets[0] = mix
+            reached.append(round(share, 4))
         for setting in settings:
             for model in models:
                 run_dir = out / "runs" / split.name.replace("/", "-").replace("=", "-") / run_name(model, setting)
@@ -271,6 +286,9 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
               "splits": [s.name for s in splits], "models": names, "max_steps": max_steps,
               "budget_unit": budget_unit, "val_fraction": val_fraction, "averaging": AVERAGING,
               "runs": runs, "tables": _tables(scores, names, settings, splits)}
+    if cotrain is not None:  # only then: the results of evaluations without co-training stay as they were
+        result["cotrain"] = {"data": str(cotrain["data"]), "real_share": cotrain["real_share"],
+                             "trials": len(cotrain["trials"]), "reached": [min(reached), max(reached)]}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "results.json", json.dumps(result, indent=1))
     atomic_write_text(out / "results.md", to_markdown(result))
@@ -354,6 +372,11 @@ def to_markdown(result: dict) -> str:
     if result.get("val_fraction"):
         lines += [f"Validation: {result['val_fraction']:g} of each split's training trials; runs scored with "
                   "their best checkpoint.", ""]
+    if result.get("cotrain"):
+        co = result["cotrain"]
+        lines += [f"Co-training: every run trained beside the {co['trials']} trials of {co['data']}, at a real share "
+                  f"of {co['real_share']:g} (reached {co['reached'][0]:.2f} to {co['reached'][1]:.2f} of the trial "
+                  "seconds); outside models on the splits' trials alone.", ""]
     training = {"P1 updates": "p1_updates", "updates": "updates", "best step": "best_step", "wall (s)": "wall_s"}
     columns = ["pooled accuracy", *training]
     for table in result["tables"]:

@@ -193,6 +193,8 @@ def evaluate_seeds(trials, splits, base_config, out: str | Path, seeds: Sequence
         per_seed.append(evaluate(trials, splits, replace(base_config, seed=seed), out / f"seed-{seed}",
                                  progress=progress, **kwargs))
     result = summarise_seeds(per_seed, seeds, reference)
+    if "cotrain" in per_seed[0]:  # co-training inside every split: the same data and share for every seed
+        result["cotrain"] = per_seed[0]["cotrain"]
     atomic_write_text(out / "results.json", json.dumps(result, indent=1))
     atomic_write_text(out / "results.md", to_markdown(result))
     return result

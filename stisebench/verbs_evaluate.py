@@ -26,6 +26,11 @@ validate on every ``--val-every`` (with ``--seeds``, drawn by each seed); each r
 with its best checkpoint.
 ``--patience N`` also stops a run after N validations without a better accuracy.
 
+Co-training. ``--cotrain URI [--real-share F]`` trains every run of this project's models on its
+split's training trials mixed with URI's trials (every split), relabelled into the data's states,
+so that about F (default 0.5) of the trial seconds are the split's (as ``stise train --cotrain``;
+:func:`eval.evaluate.evaluate`). Validation and test trials stay the split's own.
+
 Seeds. One run's held-out score is a draw (experiments/results/seeds.md: 10 to 20 points between
 seeds on the held-out technique). ``--seeds 0,1,2,3,4`` trains every run once per seed into
 ``OUT/seed-<s>/`` (the splits stay those of ``--seed``) and writes the tables over seeds
@@ -43,7 +48,7 @@ from stisebench.common import CliError, guard_output, load_config, parse_list, r
 
 def add_evaluate(sub) -> None:
     from eval.protocols import PROTOCOLS, SPLIT_FILES
-    from stisebench.verbs_train import add_kin_arguments
+    from stisebench.verbs_train import add_cotrain_arguments, add_kin_arguments
     from stisenet.variants import BUDGET_UNITS, VARIANTS, describe
 
     p = sub.add_parser("evaluate", help="train and score models under a protocol (the paper's Tables III/IV)",
@@ -70,6 +75,7 @@ def add_evaluate(sub) -> None:
     p.add_argument("--modalities", help="inputs of the StiseNet rows, e.g. vis,kin,evt (default: what the data has)")
     p.add_argument("--config", help="TrainConfig JSON shared by every run")
     add_kin_arguments(p)
+    add_cotrain_arguments(p)
     p.add_argument("--max-steps", type=int, default=500, help="every run's budget, in --budget-unit (default 500)")
     p.add_argument("--budget-unit", choices=BUDGET_UNITS[::-1], default="p1",
                    help="p1: predictor updates, equal across variants (default); updates: every update")
@@ -132,6 +138,15 @@ def _evaluate(args) -> int:
     trials = list(open_dataset(args.data))
     if not trials:
         raise CliError(f"{args.data} holds no trials")
+    cotrain = None
+    if args.real_share is not None and args.cotrain is None:
+        raise CliError("--real-share is co-training's real share: give --cotrain DATA too, or drop it")
+    if args.cotrain is not None:
+        from stisenet.plan import cotraining_trials
+
+        share = 0.5 if args.real_share is None else args.real_share
+        cotrain = {"data": args.cotrain, "real_share": share,
+                   "trials": cotraining_trials(args.cotrain, list(trials[0].state_names), share)}
     settings = [s for s in args.settings.split(",") if s]
     test_range = parse_list(args.test_range)
     if test_range is not None and len(test_range) != 2:
@@ -168,7 +183,7 @@ def _evaluate(args) -> int:
           flush=True)
     common = dict(models=models, settings=settings, max_steps=args.max_steps, budget_unit=args.budget_unit,
                   val_fraction=args.val_fraction, device=args.device, progress=not args.no_progress,
-                  protocol=args.protocol, predictors=factories)
+                  protocol=args.protocol, predictors=factories, cotrain=cotrain)
     if seeds is None:
         result = evaluate(trials, splits, base, out, **common)
     else:

@@ -140,13 +140,18 @@ def add_train_arguments(p) -> None:
                    help=f"side of the model images (default: the data's, at most {MAX_IMAGE_SIZE})")
     p.add_argument("--num-workers", type=int, metavar="N", help="data loader worker processes")
     p.add_argument("--users", metavar="LIST", help="JIGSAWS users to train on, e.g. B,C (default: all)")
+    add_cotrain_arguments(p)
+    add_kin_arguments(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_cotrain_arguments(p) -> None:
+    """``--cotrain URI`` and ``--real-share F`` (co-training), shared by ``stise train`` and ``evaluate``."""
     p.add_argument("--cotrain", metavar="URI",
                    help="co-train: a second dataset (every split) trained on beside --data's training trials, "
                         "relabelled into their states (simulated sutures beside JIGSAWS)")
     p.add_argument("--real-share", type=float, metavar="F",
                    help="with --cotrain: the share of trial seconds (hence windows) that are --data's (default 0.5)")
-    add_kin_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def add_kin_arguments(p) -> None:

@@ -60,7 +60,8 @@ if TYPE_CHECKING:  # importing this module stays light (no torch): the CLI reads
     from stisenet.trial import Trial
 
 __all__ = ["DEFAULT_MAX_STEPS", "MAX_IMAGE_SIZE", "OPERATIONAL_KEYS", "PLAN_FILE", "PlanError", "TrainingPlan",
-           "TrainingResult", "dataset_image_side", "default_image_size", "default_modalities", "plan_training"]
+           "TrainingResult", "cotraining_trials", "dataset_image_side", "default_image_size", "default_modalities",
+           "plan_training"]
 
 DEFAULT_MAX_STEPS = 1000
 #: Largest default image side (the paper's size).
@@ -403,12 +404,18 @@ def _open_jigsaws(uri: str, val_split: str | None, users: str | None) -> _Source
     return _Source("jigsaws", train, [], None, None, False, None)
 
 
-def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dict]:
-    """``source`` with ``uri``'s trials (every split) mixed into its training trials (see the module notes)."""
+def cotraining_trials(uri: str, state_names: list[str], real_share: float) -> list[Trial]:
+    """The trials of ``uri`` (every split) to co-train on beside data of ``state_names``: relabelled
+    into those states (:func:`stisenet.transfer.to_vocabulary`) and renamed ``cotrain:ID``.
+
+    Raises :class:`PlanError` (one line, naming ``--cotrain`` or ``--real-share``) for a share outside
+    (0, 1), a dataset that cannot be opened or holds no trials, or one none of whose states maps.
+    ``stise train --cotrain`` and ``stise evaluate --cotrain`` both open their second dataset here.
+    """
     from dataclasses import replace
 
     from stisenet.data import open_dataset
-    from stisenet.transfer import cotraining_mix, to_vocabulary
+    from stisenet.transfer import to_vocabulary
 
     if not 0 < real_share < 1:
         raise PlanError(f"--real-share {real_share}: give the real share of the trial seconds in (0, 1), e.g. 0.5")
@@ -418,13 +425,23 @@ def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dic
         raise PlanError(f"--cotrain {uri}: {_first_line(e)}") from None
     if not extra:
         raise PlanError(f"--cotrain {uri}: no trials; co-train on a dataset that holds some")
-    names = list(source.train[0].state_names)
+    names = list(state_names)
     # renamed cotrain:ID, apart from the data's own ids (two datasets of ours share episode ids;
     # cached visual features and cluster labels are keyed by trial id)
     extra = [replace(to_vocabulary(t, names), id=f"cotrain:{t.id}") for t in extra]
     if all((t.state < 0).all() for t in extra):
         raise PlanError(f"--cotrain {uri}: none of its states maps into the data's ({names[0]} ...); "
                         "co-train on data whose states the native -> JIGSAWS map relates")
+    return extra
+
+
+def _cotrain(source: _Source, uri: str, real_share: float) -> tuple[_Source, dict]:
+    """``source`` with ``uri``'s trials (every split) mixed into its training trials (see the module notes)."""
+    from dataclasses import replace
+
+    from stisenet.transfer import cotraining_mix
+
+    extra = cotraining_trials(uri, list(source.train[0].state_names), real_share)
     mix, reached = cotraining_mix(source.train, extra, real_share)
     repeats = {side: sum(t is first for t in mix) for side, first in (("real", source.train[0]), ("cotrain", extra[0]))}
     record = {"data": uri, "real_share": real_share, "reached": round(reached, 4), "trials": len(extra),

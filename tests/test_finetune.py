@@ -193,3 +193,46 @@ def test_cotraining_on_data_of_one_vocabulary_keeps_the_labels(pretrained, tmp_p
     assert [i for i in own if i.startswith("cotrain:")] == [f"cotrain:{t.id}" for t in trials]  # apart from --data's
     run = json.loads((out / "config.json").read_text())
     assert run["state_names"] == list(trials[0].state_names)
+
+
+def test_evaluate_cotrains_inside_every_split(pretrained, tmp_path, capsys):
+    from eval.protocols import make_splits
+
+    from stisenet.plan import cotraining_trials
+
+    data, _ = pretrained
+    trials = list(open_dataset(data))
+    extra = cotraining_trials(str(data), list(trials[0].state_names), 0.8)
+    assert [t.id for t in extra] == [f"cotrain:{t.id}" for t in trials]
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--data", str(data), "--protocol", "kfold", "--k", "2", "--models", "na",
+                 "--settings", "causal", "--modalities", "kin", "--max-steps", "2", "--config",
+                 str(_short_windows(tmp_path)), "--cotrain", str(data), "--real-share", "0.8", "--out", str(out),
+                 "--no-progress"]) == 0
+    result = json.loads((out / "results.json").read_text())
+    reached = []
+    for split in make_splits(trials, "kfold", k=2, seed=0):
+        own = [t for t in trials if t.id in set(split.train_ids)]
+        mix, share = cotraining_mix(own, extra, 0.8)  # the same trials, renamed cotrain:ID
+        reached.append(share)
+        run = next(r for r in result["runs"] if r["split"] == split.name)
+        plan = json.loads((out / run["run"] / "config.json").read_text())  # the run as it trained
+        r_real, r_co = mix.count(own[0]), mix.count(extra[0])
+        assert r_real > 1 and r_co == 1  # the split's own trials repeated to reach 0.8
+        assert plan["trials"]["train"] == [t.id for t in own] * r_real + [t.id for t in extra] * r_co
+        assert not set(plan["trials"].get("val") or []) & {f"cotrain:{t.id}" for t in trials}
+    assert result["cotrain"] == {"data": str(data), "real_share": 0.8, "trials": len(trials),
+                                 "reached": [pytest.approx(min(reached), abs=1e-4), pytest.approx(max(reached), abs=1e-4)]}
+    assert "Co-training: every run trained beside" in (out / "results.md").read_text()
+
+
+def test_bad_evaluate_cotrain_calls_write_nothing(pretrained, tmp_path, capsys):
+    data, _ = pretrained
+    for flags, message in ((["--real-share", "0.5"], "give --cotrain DATA"),
+                           (["--cotrain", str(tmp_path / "none")], "--cotrain"),
+                           (["--cotrain", str(data), "--real-share", "0"], "in (0, 1)")):
+        out = tmp_path / "eval"
+        assert main(["evaluate", "--data", str(data), "--protocol", "kfold", "--k", "2", "--models", "na",
+                     "--max-steps", "1", "--out", str(out), "--no-progress", *flags]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
