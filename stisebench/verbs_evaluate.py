@@ -108,7 +108,8 @@ def _evaluate(args) -> int:
     from eval.predictor import check_signature, load_factory, spec_name, unique_names
     from eval.protocols import make_splits
     from stisenet.data import open_dataset
-    from stisenet.plan import dataset_image_side, default_image_size, default_modalities
+    from stisenet.plan import (cotraining_share, cotraining_trials, dataset_image_side, default_image_size,
+                               default_modalities)
     from stisenet.train import TrainConfig
     from stisenet.variants import VARIANTS
 
@@ -139,12 +140,8 @@ def _evaluate(args) -> int:
     if not trials:
         raise CliError(f"{args.data} holds no trials")
     cotrain = None
-    if args.real_share is not None and args.cotrain is None:
-        raise CliError("--real-share is co-training's real share: give --cotrain DATA too, or drop it")
+    share = cotraining_share(args.cotrain, args.real_share)
     if args.cotrain is not None:
-        from stisenet.plan import cotraining_trials
-
-        share = 0.5 if args.real_share is None else args.real_share
         cotrain = {"data": args.cotrain, "real_share": share,
                    "trials": cotraining_trials(args.cotrain, list(trials[0].state_names), share)}
     settings = [s for s in args.settings.split(",") if s]

@@ -60,7 +60,7 @@ if TYPE_CHECKING:  # importing this module stays light (no torch): the CLI reads
     from stisenet.trial import Trial
 
 __all__ = ["DEFAULT_MAX_STEPS", "MAX_IMAGE_SIZE", "OPERATIONAL_KEYS", "PLAN_FILE", "PlanError", "TrainingPlan",
-           "TrainingResult", "cotraining_trials", "dataset_image_side", "default_image_size", "default_modalities",
+           "TrainingResult", "cotraining_share", "cotraining_trials", "dataset_image_side", "default_image_size", "default_modalities",
            "plan_training"]
 
 DEFAULT_MAX_STEPS = 1000
@@ -218,10 +218,9 @@ patience, val_every, cotrain, real_share, progress
     _check_out(out)
     source = _open(str(data), train_split, val_split, users)
     cotrained = None
+    share = cotraining_share(cotrain, real_share)
     if cotrain is not None:
-        source, cotrained = _cotrain(source, str(cotrain), 0.5 if real_share is None else real_share)
-    elif real_share is not None:
-        raise PlanError("--real-share is co-training's real share: give --cotrain DATA too, or drop it")
+        source, cotrained = _cotrain(source, str(cotrain), share)
     model_cfg = _model_settings(model_cfg, source, modalities, variant, causal, config_source)
     unet_info = None
     if unet is not None or pretrain_unet_steps is not None:
@@ -402,6 +401,16 @@ def _open_jigsaws(uri: str, val_split: str | None, users: str | None) -> _Source
     if not train:
         raise PlanError(f"--data {uri}: no JIGSAWS trials found there" + (f" for users {users}" if users else ""))
     return _Source("jigsaws", train, [], None, None, False, None)
+
+
+def cotraining_share(cotrain: str | Path | None, real_share: float | None) -> float | None:
+    """The real share co-training asks for: ``real_share``, 0.5 by default; None without ``cotrain``,
+    where a ``real_share`` given is a :class:`PlanError` (``stise train`` and ``evaluate`` alike)."""
+    if cotrain is None:
+        if real_share is not None:
+            raise PlanError("--real-share is co-training's real share: give --cotrain DATA too, or drop it")
+        return None
+    return 0.5 if real_share is None else real_share
 
 
 def cotraining_trials(uri: str, state_names: list[str], real_share: float) -> list[Trial]:

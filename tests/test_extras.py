@@ -61,7 +61,7 @@ def test_require_is_an_import_error_and_a_value_error(without):
     assert require("json", "none").dumps([1]) == "[1]"
 
 
-def test_importing_umap_leaves_torchs_thread_count(tmp_path):
+def test_importing_umap_leaves_torchs_thread_count():
     """Importing umap starts numba's OpenMP layer, which resets the OpenMP threads torch shares; through
     ``require`` the count stays what the process set (the runs after a UMAP figure compute the same floats)."""
     pytest.importorskip("umap")

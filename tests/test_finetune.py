@@ -168,13 +168,15 @@ def _short_windows(tmp_path):
     return path
 
 
-def test_bad_cotrain_calls_write_nothing(pretrained, tmp_path, capsys):
+@pytest.mark.parametrize("verb, bad_share", [(["train", "--variant", "na", "--modalities", "kin"], "1.5"),
+                                             (["evaluate", "--protocol", "kfold", "--k", "2", "--models", "na"], "0")])
+def test_bad_cotrain_calls_write_nothing(pretrained, tmp_path, capsys, verb, bad_share):
     data, _ = pretrained
     for flags, message in ((["--real-share", "0.5"], "give --cotrain DATA"),
                            (["--cotrain", str(tmp_path / "none")], "--cotrain"),
-                           (["--cotrain", str(data), "--real-share", "1.5"], "in (0, 1)")):
+                           (["--cotrain", str(data), "--real-share", bad_share], "in (0, 1)")):
         out = tmp_path / "run"
-        assert main(["train", "--data", str(data), "--variant", "na", "--modalities", "kin", "--max-steps", "1",
+        assert main([verb[0], "--data", str(data), *verb[1:], "--max-steps", "1",
                      "--out", str(out), "--no-progress", *flags]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
@@ -195,44 +197,34 @@ def test_cotraining_on_data_of_one_vocabulary_keeps_the_labels(pretrained, tmp_p
     assert run["state_names"] == list(trials[0].state_names)
 
 
-def test_evaluate_cotrains_inside_every_split(pretrained, tmp_path, capsys):
-    from eval.protocols import make_splits
+def test_evaluate_cotrains_inside_every_split(pretrained, small_dataset, tmp_path):
+    from eval.protocols import hold_out_validation, make_splits
 
     from stisenet.plan import cotraining_trials
 
-    data, _ = pretrained
-    trials = list(open_dataset(data))
-    extra = cotraining_trials(str(data), list(trials[0].state_names), 0.8)
-    assert [t.id for t in extra] == [f"cotrain:{t.id}" for t in trials]
+    sim, _ = pretrained  # co-trained beside small_dataset's 6 trials (3 of them train a fold, 1 validates)
+    trials = list(open_dataset(small_dataset))
+    extra = cotraining_trials(str(sim), list(trials[0].state_names), 0.8)
+    assert [t.id for t in extra] == [f"cotrain:{t.id}" for t in open_dataset(sim)]
     out = tmp_path / "eval"
-    assert main(["evaluate", "--data", str(data), "--protocol", "kfold", "--k", "2", "--models", "na",
+    assert main(["evaluate", "--data", str(small_dataset), "--protocol", "kfold", "--k", "2", "--models", "na",
                  "--settings", "causal", "--modalities", "kin", "--max-steps", "2", "--config",
-                 str(_short_windows(tmp_path)), "--cotrain", str(data), "--real-share", "0.8", "--out", str(out),
-                 "--no-progress"]) == 0
+                 str(_short_windows(tmp_path)), "--val-fraction", "0.3", "--cotrain", str(sim), "--real-share", "0.8",
+                 "--out", str(out), "--no-progress"]) == 0
     result = json.loads((out / "results.json").read_text())
     reached = []
     for split in make_splits(trials, "kfold", k=2, seed=0):
+        split, val_ids = hold_out_validation(split, 0.3, 0)  # as evaluate carves it, before the mix
         own = [t for t in trials if t.id in set(split.train_ids)]
-        mix, share = cotraining_mix(own, extra, 0.8)  # the same trials, renamed cotrain:ID
+        mix, share = cotraining_mix(own, extra, 0.8)
         reached.append(share)
         run = next(r for r in result["runs"] if r["split"] == split.name)
         plan = json.loads((out / run["run"] / "config.json").read_text())  # the run as it trained
         r_real, r_co = mix.count(own[0]), mix.count(extra[0])
         assert r_real > 1 and r_co == 1  # the split's own trials repeated to reach 0.8
         assert plan["trials"]["train"] == [t.id for t in own] * r_real + [t.id for t in extra] * r_co
-        assert not set(plan["trials"].get("val") or []) & {f"cotrain:{t.id}" for t in trials}
-    assert result["cotrain"] == {"data": str(data), "real_share": 0.8, "trials": len(trials),
+        assert plan["trials"]["val"] == list(val_ids) and val_ids  # the split's own, no co-trained trial
+    assert result["cotrain"] == {"data": str(sim), "real_share": 0.8, "trials": len(extra),
                                  "reached": [pytest.approx(min(reached), abs=1e-4), pytest.approx(max(reached), abs=1e-4)]}
     assert "Co-training: every run trained beside" in (out / "results.md").read_text()
 
-
-def test_bad_evaluate_cotrain_calls_write_nothing(pretrained, tmp_path, capsys):
-    data, _ = pretrained
-    for flags, message in ((["--real-share", "0.5"], "give --cotrain DATA"),
-                           (["--cotrain", str(tmp_path / "none")], "--cotrain"),
-                           (["--cotrain", str(data), "--real-share", "0"], "in (0, 1)")):
-        out = tmp_path / "eval"
-        assert main(["evaluate", "--data", str(data), "--protocol", "kfold", "--k", "2", "--models", "na",
-                     "--max-steps", "1", "--out", str(out), "--no-progress", *flags]) == 2
-        err = capsys.readouterr().err
-        assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
