@@ -22,9 +22,11 @@ $(STAMP): pyproject.toml constraints.txt
 demo: setup
 	$(VENV)/bin/stise demo
 
-# The suite runs its modules on TEST_WORKERS processes (pytest-xdist; "auto": one a core), each module
-# whole on one of them, so its module-scoped fixtures are built once. TEST_WORKERS=0 runs it in this process.
-TEST_WORKERS ?= auto
+# The suite runs its modules on TEST_WORKERS processes (pytest-xdist; default: one per core this process
+# may use, as nproc counts them: it honours CPU affinity, so a container's cpuset, where xdist's "auto"
+# counts the host's physical cores), each module whole on one of them, so its module-scoped fixtures are built once.
+# TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo auto)
 TEST_FLAGS   := -n $(TEST_WORKERS) --dist loadfile
 
 test: setup

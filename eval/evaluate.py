@@ -251,7 +251,8 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     _check_arguments(models, settings, predictors, budget_unit, val_fraction, base_config)
     base_config = replace(base_config, budget_unit=budget_unit)
     by_id = {t.id: t for t in trials}
-    has_events = all(t.events is not None and t.events.shape[1] > 0 for t in trials)
+    mixed = [*trials, *(cotrain["trials"] if cotrain is not None else ())]  # what the runs' training trials hold
+    has_events = all(t.events is not None and t.events.shape[1] > 0 for t in mixed)
     out = Path(out)
     scores: dict[tuple[str, str], list[dict]] = {}
     runs = []
@@ -358,6 +359,13 @@ def _table_order(settings) -> list[str]:
     return [t for s in order for t in ((s, STREAM_TABLE) if s == "causal" else (s,))]
 
 
+def cotraining_line(co: Mapping[str, Any]) -> str:
+    """The results.md sentence for a ``cotrain`` record (:func:`evaluate`'s, or its range over seeds)."""
+    return (f"Co-training: every run trained beside the {co['trials']} trials of {co['data']}, at a real share "
+            f"of {co['real_share']:g} (reached {co['reached'][0]:.2f} to {co['reached'][1]:.2f} of the trial "
+            "seconds); outside models on the splits' trials alone.")
+
+
 def to_markdown(result: dict) -> str:
     """Tables III/IV layout: one table per setting, one row per model, metrics in percent, the pooled
     accuracy, then the runs' mean P1 updates, total updates, best step and training seconds (— for
@@ -373,10 +381,7 @@ def to_markdown(result: dict) -> str:
         lines += [f"Validation: {result['val_fraction']:g} of each split's training trials; runs scored with "
                   "their best checkpoint.", ""]
     if result.get("cotrain"):
-        co = result["cotrain"]
-        lines += [f"Co-training: every run trained beside the {co['trials']} trials of {co['data']}, at a real share "
-                  f"of {co['real_share']:g} (reached {co['reached'][0]:.2f} to {co['reached'][1]:.2f} of the trial "
-                  "seconds); outside models on the splits' trials alone.", ""]
+        lines += [cotraining_line(result["cotrain"]), ""]
     training = {"P1 updates": "p1_updates", "updates": "updates", "best step": "best_step", "wall (s)": "wall_s"}
     columns = ["pooled accuracy", *training]
     for table in result["tables"]:

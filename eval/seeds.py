@@ -193,8 +193,10 @@ def evaluate_seeds(trials, splits, base_config, out: str | Path, seeds: Sequence
         per_seed.append(evaluate(trials, splits, replace(base_config, seed=seed), out / f"seed-{seed}",
                                  progress=progress, **kwargs))
     result = summarise_seeds(per_seed, seeds, reference)
-    if "cotrain" in per_seed[0]:  # co-training inside every split: the same data and share for every seed
-        result["cotrain"] = per_seed[0]["cotrain"]
+    if "cotrain" in per_seed[0]:  # the same data and share for every seed; each seed's validation draw moves the mix
+        reached = [r["cotrain"]["reached"] for r in per_seed]
+        result["cotrain"] = {**per_seed[0]["cotrain"],
+                             "reached": [min(r[0] for r in reached), max(r[1] for r in reached)]}
     atomic_write_text(out / "results.json", json.dumps(result, indent=1))
     atomic_write_text(out / "results.md", to_markdown(result))
     return result
@@ -208,6 +210,10 @@ def to_markdown(result: dict) -> str:
              f"{'P1 updates' if result.get('budget_unit') == 'p1' else 'updates'} per run)", "",
              f"Seeds: {', '.join(map(str, seeds))}. Averaging: {result['averaging']}. Each seed's own tables: "
              "seed-<s>/results.md.", ""]
+    if result.get("cotrain"):
+        from eval.evaluate import cotraining_line
+
+        lines += [cotraining_line(result["cotrain"]), ""]
     for table in result["tables"]:
         lines += [f"## {table['title']}", "",
                   "| model | " + " | ".join(METRICS) + " | accuracy 95 % CI | accuracy per seed |",

@@ -108,8 +108,8 @@ def _evaluate(args) -> int:
     from eval.predictor import check_signature, load_factory, spec_name, unique_names
     from eval.protocols import make_splits
     from stisenet.data import open_dataset
-    from stisenet.plan import (cotraining_share, cotraining_trials, dataset_image_side, default_image_size,
-                               default_modalities)
+    from stisenet.plan import (check_modalities, cotraining_share, cotraining_trials, dataset_image_side,
+                               default_image_size, default_modalities)
     from stisenet.train import TrainConfig
     from stisenet.variants import VARIANTS
 
@@ -139,11 +139,11 @@ def _evaluate(args) -> int:
     trials = list(open_dataset(args.data))
     if not trials:
         raise CliError(f"{args.data} holds no trials")
-    cotrain = None
     share = cotraining_share(args.cotrain, args.real_share)
-    if args.cotrain is not None:
-        cotrain = {"data": args.cotrain, "real_share": share,
-                   "trials": cotraining_trials(args.cotrain, list(trials[0].state_names), share)}
+    if args.cotrain is not None and not models:
+        raise CliError(f"--cotrain {args.cotrain}: it mixes the training trials of this project's models, and "
+                       "--models names none (outside --model predictors train on the split's trials alone); "
+                       "give --models too or drop --cotrain")
     settings = [s for s in args.settings.split(",") if s]
     test_range = parse_list(args.test_range)
     if test_range is not None and len(test_range) != 2:
@@ -165,8 +165,16 @@ def _evaluate(args) -> int:
         raise CliError(f"--val-fraction is {args.val_fraction}; use a number in [0, 1) (0: no validation)")
     if args.max_steps < 0:
         raise CliError(f"--max-steps is {args.max_steps}; use an integer >= 0")
+    cotrain = None
+    if args.cotrain is not None:  # after the checks that need no data: a typo costs no dataset read
+        cotrain = {"data": args.cotrain, "real_share": share,
+                   "trials": cotraining_trials(args.cotrain, list(trials[0].state_names), share)}
+    mixed = trials + (cotrain["trials"] if cotrain else [])  # the inputs every run's training trials offer
     if args.modalities or "modalities" not in d.get("model", {}):
-        d.setdefault("model", {})["modalities"] = args.modalities or ",".join(default_modalities(trials))
+        d.setdefault("model", {})["modalities"] = args.modalities or ",".join(default_modalities(mixed))
+    if cotrain is not None:
+        check_modalities(cotrain["trials"], str(d["model"]["modalities"]).split(","), "co-trained",
+                         d["model"].get("in_channels", 4) == 4)
     reads_images = "vis" in str(d["model"]["modalities"]) or any(
         "vis" in m.partition(":")[2] for m in models)
     if reads_images and "image_size" not in d["model"] and not args.data.startswith("jigsaws:"):

@@ -60,7 +60,7 @@ if TYPE_CHECKING:  # importing this module stays light (no torch): the CLI reads
     from stisenet.trial import Trial
 
 __all__ = ["DEFAULT_MAX_STEPS", "MAX_IMAGE_SIZE", "OPERATIONAL_KEYS", "PLAN_FILE", "PlanError", "TrainingPlan",
-           "TrainingResult", "cotraining_share", "cotraining_trials", "dataset_image_side", "default_image_size", "default_modalities",
+           "TrainingResult", "check_modalities", "cotraining_share", "cotraining_trials", "dataset_image_side", "default_image_size", "default_modalities",
            "plan_training"]
 
 DEFAULT_MAX_STEPS = 1000
@@ -464,24 +464,31 @@ def _model_settings(model_cfg: dict, source: _Source, modalities, variant, causa
     if modalities is None and "modalities" in model_cfg:
         modalities = _modalities(model_cfg["modalities"], f"{where}: model.modalities")
     modalities = tuple(m for m in MODALITIES if m in (modalities or default_modalities(trials)))
-    if "evt" in modalities:
-        lacking = [t.id for t in trials if t.events is None]
-        if lacking:
-            raise PlanError(f"modality evt: {source.kind} trials have no events ({lacking[0]} ...); "
-                            "drop evt from --modalities")
-    if "vis" in modalities:
-        need_mask = model_cfg.get("in_channels", 4) == 4
-        lacking = [t.id for t in trials if not t.has_rgb or (need_mask and not t.has_mask)]
-        if lacking:
-            what = "rgb and mask" if need_mask else "rgb"
-            raise PlanError(f"modality vis: trial {lacking[0]} has no {what}; drop vis from --modalities"
-                            + (" or set model.in_channels 3 in --config" if need_mask and not source.masks else ""))
+    check_modalities(trials, modalities, source.kind, model_cfg.get("in_channels", 4) == 4)
     model_cfg = {**model_cfg, "modalities": list(modalities)}
     if variant is not None:
         model_cfg["variant"] = variant
     if causal is not None:
         model_cfg["causal"] = causal
     return model_cfg
+
+
+def check_modalities(trials: Sequence[Trial], modalities: Sequence[str], kind: str, need_mask: bool = True) -> None:
+    """Raise :class:`PlanError` (one line, naming the modality and the fix) where a trial lacks an input
+    of ``modalities``: events for ``evt``, rgb (and the mask, with ``need_mask``) for ``vis``. ``kind``
+    names the trials in the message ("dataset", "jigsaws", "co-trained")."""
+    if "evt" in modalities:
+        lacking = [t.id for t in trials if t.events is None]
+        if lacking:
+            raise PlanError(f"modality evt: {kind} trials have no events ({lacking[0]} ...); "
+                            "drop evt from --modalities")
+    if "vis" in modalities:
+        lacking = [t for t in trials if not t.has_rgb or (need_mask and not t.has_mask)]
+        if lacking:
+            what = "rgb and mask" if need_mask else "rgb"
+            no_masks = need_mask and any(t.has_rgb and not t.has_mask for t in lacking)
+            raise PlanError(f"modality vis: {kind} trial {lacking[0].id} has no {what}; drop vis from --modalities"
+                            + (" or set model.in_channels 3 in --config" if no_masks else ""))
 
 
 def default_image_size(model_cfg: Mapping, image_side: int | None) -> int:

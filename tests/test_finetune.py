@@ -100,6 +100,27 @@ def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, 
     assert not out.exists()
 
 
+def test_the_sim2real_results_table_is_the_rendering_of_its_numbers(monkeypatch):
+    """The committed co-training table is what the script writes from the committed results.json, and its
+    gain rows are the right pairs: each model against scratch, then the co-trained ones against their controls."""
+    root = Path(__file__).parents[1]
+    monkeypatch.syspath_prepend(str(root / "experiments"))
+    import sim2real_jigsaws as s2r
+
+    models = ["scratch", "sim-pretrained", "co-trained", "scratch-long", "pretrained-co-trained"]
+    assert s2r._pairs(models) == [(m, "scratch") for m in models[1:]] + [
+        ("co-trained", "scratch-long"), ("pretrained-co-trained", "scratch-long"),
+        ("pretrained-co-trained", "co-trained"), ("pretrained-co-trained", "sim-pretrained")]
+    assert s2r._pairs(["scratch", "co-trained"]) == [("co-trained", "scratch")]  # a control only where it ran
+    name = root / "experiments" / "results" / "sim2real_jigsaws-camera-users-cotrain"
+    res = json.loads(name.with_suffix(".json").read_text())
+    assert s2r._markdown(res).strip() == name.with_suffix(".md").read_text().strip()
+    for label, by_seed in (("co-trained - scratch-long", ("co-trained", "scratch-long")),
+                           ("sim-pretrained", ("sim-pretrained", "scratch"))):
+        a, b = (res["per_seed_accuracy"]["by_users"][m]["1"] for m in by_seed)
+        assert res["gains"][label]["by_users"]["1"][0] == pytest.approx(np.mean(np.subtract(a, b)), abs=0.01)
+
+
 def test_same_vocabulary_keeps_the_head_and_freezing_holds(pretrained, tmp_path):
     data, pre = pretrained
     out = tmp_path / "ft"
@@ -180,6 +201,35 @@ def test_bad_cotrain_calls_write_nothing(pretrained, tmp_path, capsys, verb, bad
                      "--out", str(out), "--no-progress", *flags]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_evaluate_refuses_cotraining_it_cannot_do(pretrained, small_dataset, tmp_path, capsys):
+    sim, _ = pretrained  # kinematics and events, no images
+    knn = Path(__file__).resolve().parents[1] / "examples" / "byom" / "knn.py"
+    for flags, message in ((["--models", "", "--model", f"{knn}:make"], "give --models too"),  # nothing would co-train
+                           (["--models", "na", "--modalities", "kin,vis"], "co-trained trial cotrain:")):
+        out = tmp_path / "eval"
+        assert main(["evaluate", "--data", str(small_dataset), "--protocol", "kfold", "--k", "2", "--settings",
+                     "causal", "--max-steps", "1", "--cotrain", str(sim), "--out", str(out), "--no-progress",
+                     *flags]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_evaluate_cotraining_over_seeds_defaults_to_the_inputs_both_offer(pretrained, small_dataset, tmp_path):
+    sim, _ = pretrained  # small_dataset offers vis, kin and evt; the sim data kin and evt only
+    out = tmp_path / "seeds"
+    assert main(["evaluate", "--data", str(small_dataset), "--protocol", "kfold", "--k", "2", "--models", "na",
+                 "--settings", "causal", "--max-steps", "1", "--config", str(_short_windows(tmp_path)),
+                 "--val-fraction", "0.3", "--cotrain", str(sim), "--seeds", "0,1", "--out", str(out),
+                 "--no-progress"]) == 0
+    per_seed = [json.loads((out / f"seed-{s}" / "results.json").read_text())["cotrain"]["reached"] for s in (0, 1)]
+    assert per_seed[0] != per_seed[1]  # each seed validates on other trials, so its mix differs
+    result = json.loads((out / "results.json").read_text())
+    assert result["cotrain"]["reached"] == [min(r[0] for r in per_seed), max(r[1] for r in per_seed)]
+    assert "Co-training: every run trained beside" in (out / "results.md").read_text()
+    run = json.loads((out / "seed-0" / "results.json").read_text())["runs"][0]["run"]
+    assert json.loads((out / "seed-0" / run / "config.json").read_text())["train"]["model"]["modalities"] == ["kin", "evt"]
 
 
 def test_cotraining_on_data_of_one_vocabulary_keeps_the_labels(pretrained, tmp_path):
