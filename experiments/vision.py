@@ -16,7 +16,9 @@ score):
 3. ``norm``: the pooled features layer-normalised before the visual LSTM;
 4. ``unet-mask``: the mask channel predicted by the U-Net from the RGB (``mask_channel: unet``),
    as on real video and as a nuisance sweep needs (a true mask ignores every image factor);
-5. ``longer``: 4x the predictor updates.
+5. ``longer``: 4x the predictor updates;
+6. ``longer-8x``: 8x the predictor updates (at 4x the vision-only model still gained 15 points over
+   1x, so the budget, not the read-out, was what bound it last).
 
 Then, with the last step's model settings and the base budget (``--max-steps``: the kinematic
 attention encoder makes an update far dearer than the cached visual features do), the
@@ -51,6 +53,7 @@ STEPS: list[tuple[str, str, dict, int]] = [
     ("norm", "pooled features layer-normalised before the visual LSTM", {"vis_norm": True}, 1),
     ("unet-mask", "the mask channel predicted by the U-Net from the RGB", {"mask_channel": "unet"}, 1),
     ("longer", "4x the predictor updates", {}, 4),
+    ("longer-8x", "8x the predictor updates", {}, 8),
 ]
 INPUT_MODELS = ("na:kin", "na")  # trained beside the last step, at the base budget
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
@@ -146,7 +149,7 @@ def _markdown(result: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/vision")
-    ap.add_argument("--max-steps", type=int, default=600, help="predictor updates of every run (before a step's x4)")
+    ap.add_argument("--max-steps", type=int, default=600, help="predictor updates of every run (before a step's multiplier)")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--unet-steps", type=int, default=300)
     ap.add_argument("--workers", type=int, default=2)
