@@ -114,7 +114,8 @@ def model_config(base, model: str, causal: bool, has_events: bool):
 
     ``model`` is a variant, or a variant with its own inputs (:func:`parse_model`). The
     kinematics-only baselines drop the visual options (U-Net initialisation, frozen trunk), as does
-    a row without images; the non-causal rows drop stream inference and ``chunk_length``, which
+    a row without images, and a row that does not read both images and kinematics drops
+    ``kin_dropout``; the non-causal rows drop stream inference and ``chunk_length``, which
     need a causal model.
     """
     m = base.model
@@ -124,6 +125,8 @@ def model_config(base, model: str, causal: bool, has_events: bool):
     modalities = (("kin",) if variant in BASELINES else own if own is not None
                   else tuple(x for x in m.modalities if x != "evt" or has_events))
     visual = {} if "vis" in modalities else {"unet_init": None, "freeze_vis_trunk": False}
+    if not {"vis", "kin"} <= set(modalities):
+        visual["kin_dropout"] = 0.0  # it makes a fused model read its images; a row of one input has none to blank
     causal_only = {} if causal else {"chunk_length": None}
     inference = m.inference if causal else "window"
     vis_only = {} if "vis" in modalities else {"mask_channel": "input"}

@@ -93,6 +93,12 @@ class TrainConfig:
         an offset of std ``kin_offset``. Drawn from a generator seeded by the run seed, the rank
         and the update index, so a resumed run draws what the uninterrupted one would. Validation
         and inference read the data unchanged.
+    kin_dropout : float
+        Probability that a training window's kinematics and events are blanked (set to 0 after
+        normalisation, the training mean; events to none), so that a model reading images beside
+        them must learn the state from its images too, and an image factor can then move it (ours;
+        0 disables it). Drawn per window as the augmentation is; validation and inference read
+        every input. Only for models that read ``vis`` and ``kin``.
     class_balance : float
         Class-balanced state loss: L_M weights each labelled training frame of state c by
         ``(N / (C n_c)) ** class_balance`` (``n_c`` frames of c among the ``N`` labelled training
@@ -138,6 +144,7 @@ class TrainConfig:
     kin_noise: float = 0.0
     kin_scale: float = 0.0
     kin_offset: float = 0.0
+    kin_dropout: float = 0.0
     class_balance: float = 0.0
     technique_clusters: dict[str, int] | None = None
     freeze_vis_trunk: bool = False
@@ -181,6 +188,14 @@ class TrainConfig:
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < 10):
                 _fail(name, f"is {value!r}", "use a standard deviation in z units, >= 0 and < 10 (0 disables it)")
             setattr(self, name, float(value))
+        if not (isinstance(self.kin_dropout, (int, float)) and not isinstance(self.kin_dropout, bool)
+                and 0 <= self.kin_dropout < 1):
+            _fail("kin_dropout", f"is {self.kin_dropout!r}", "use a probability in [0, 1) (0 disables it)")
+        self.kin_dropout = float(self.kin_dropout)
+        if self.kin_dropout and not {"vis", "kin"} <= set(self.model.modalities):
+            _fail("kin_dropout", f"is {self.kin_dropout} for a model reading {'+'.join(self.model.modalities)}",
+                  "use it with a model that reads vis and kin (it blanks the kinematics so the images must carry "
+                  "the state), or set it to 0")
         if not (isinstance(self.class_balance, (int, float)) and not isinstance(self.class_balance, bool)
                 and 0 <= self.class_balance <= 1):
             _fail("class_balance", f"is {self.class_balance!r}", "use an exponent in [0, 1] (0: unweighted, "

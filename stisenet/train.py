@@ -71,6 +71,11 @@ normalised kinematics of every training batch (:func:`augment_kinematics`), from
 seeded by the run seed, the rank and the update index: no draw from the global RNG, and a resumed
 run draws what the uninterrupted one would.
 
+Blanked kinematics. With ``kin_dropout`` p > 0 (TrainConfig) each training window's kinematics and
+events are set to 0 (the normalised mean; no events) with probability p (:func:`blank_windows`, a
+generator seeded as the augmentation's), so a model that also reads images must learn the state
+from them, where it would otherwise lean on its kinematics alone.
+
 Class balance. With ``class_balance`` p > 0 (TrainConfig) the state loss L_M weights each frame
 by its class's ``(N / (C n_c)) ** p`` (:func:`stisenet.losses.class_weights`), from the labelled
 frames of the training trials (each frame once, not per overlapping window); every side of the
@@ -118,7 +123,7 @@ from stisenet.windows import WindowDataset, compute_visual_features, pad_windows
 
 __all__ = ["BEST_CHECKPOINT", "CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "OPERATIONAL_FIELDS",
            "VAL_LOG_FILE", "TrainConfig", "VisualFeatureStiseNet", "build_model", "load_checkpoint", "run_summary",
-           "augment_kinematics", "train"]
+           "augment_kinematics", "blank_windows", "train"]
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
@@ -473,13 +478,18 @@ class _Trainer:
         return self.model
 
     def _augment(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
-        """The batch of update ``step`` with its kinematics augmented (TrainConfig ``kin_noise`` ...)."""
+        """The batch of update ``step`` with its kinematics augmented (TrainConfig ``kin_noise`` ...) and,
+        with ``kin_dropout``, some windows' kinematics and events blanked."""
         cfg = self.config
-        if "kin" not in batch or not (cfg.kin_noise or cfg.kin_scale or cfg.kin_offset):
-            return batch
-        generator = torch.Generator().manual_seed(_derived_seed("stisenet.augment", cfg.seed, self.group.rank, step))
-        return {**batch, "kin": augment_kinematics(batch["kin"], noise=cfg.kin_noise, scale=cfg.kin_scale,
-                                                   offset=cfg.kin_offset, generator=generator)}
+        if "kin" in batch and (cfg.kin_noise or cfg.kin_scale or cfg.kin_offset):
+            generator = torch.Generator().manual_seed(_derived_seed("stisenet.augment", cfg.seed, self.group.rank, step))
+            batch = {**batch, "kin": augment_kinematics(batch["kin"], noise=cfg.kin_noise, scale=cfg.kin_scale,
+                                                        offset=cfg.kin_offset, generator=generator)}
+        if cfg.kin_dropout:
+            generator = torch.Generator().manual_seed(_derived_seed("stisenet.kin_dropout", cfg.seed, self.group.rank,
+                                                                    step))
+            batch = blank_windows(batch, cfg.kin_dropout, ("kin", "evt"), generator)
+        return batch
 
     def _validation_due(self, step: int) -> bool:
         """Whether ``step`` updates done end a validation period (``val_every``, in the budget unit)."""
@@ -605,6 +615,26 @@ class _Trainer:
         """Rank 0: best.pt := last.pt, atomically."""
         folder = self.out / CHECKPOINT_DIR
         atomic_write(folder / BEST_CHECKPOINT, lambda tmp: shutil.copyfile(folder / LAST_CHECKPOINT, tmp))
+
+
+def blank_windows(batch: dict[str, torch.Tensor], p: float, keys, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """``batch`` with the inputs ``keys`` of each window set to 0, with probability ``p`` per window
+    (one draw per window, shared by the keys; TrainConfig ``kin_dropout``).
+
+    Examples
+    --------
+    >>> batch = {"kin": torch.ones(4, 3, 2), "evt": torch.ones(4, 3, 1), "vis": torch.ones(4, 3, 5)}
+    >>> out = blank_windows(batch, 0.5, ("kin", "evt"), torch.Generator().manual_seed(0))
+    >>> blank = out["kin"].sum(dim=(1, 2)) == 0
+    >>> bool(torch.equal(blank, out["evt"].sum(dim=(1, 2)) == 0)), torch.equal(out["vis"], batch["vis"])
+    (True, True)
+    """
+    present = [k for k in keys if k in batch]
+    if not present:
+        return batch
+    B = batch[present[0]].shape[0]
+    keep = (torch.rand(B, generator=generator) >= p).float()  # (B,) 1 keeps the window's inputs
+    return {**batch, **{k: batch[k] * keep.view(B, *([1] * (batch[k].dim() - 1))).to(batch[k]) for k in present}}
 
 
 def augment_kinematics(kin: torch.Tensor, *, noise: float, scale: float, offset: float,

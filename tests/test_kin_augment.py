@@ -1,4 +1,4 @@
-"""Training-time augmentation of the kinematic features (TrainConfig kin_noise, kin_scale, kin_offset)."""
+"""Training-time augmentation of the kinematic features (TrainConfig kin_noise, kin_scale, kin_offset) and the blanking of whole windows (kin_dropout)."""
 
 import dataclasses
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from stisenet.runconfig import TrainConfig
-from stisenet.train import augment_kinematics, train
+from stisenet.train import augment_kinematics, blank_windows, train
 from tests.test_stisenet_training import log_lines, tiny_config, train_config, trials, weights
 
 
@@ -40,3 +40,53 @@ def test_bad_augmentation_values_are_named():
     for name, value in (("kin_noise", -0.1), ("kin_scale", "big"), ("kin_offset", True)):
         with pytest.raises(ValueError, match=rf"TrainConfig.{name} is .*use a standard deviation in z units"):
             TrainConfig(**{name: value})
+
+
+def test_blanked_windows_drop_kinematics_and_events_together_and_only_from_their_generator():
+    batch = {"kin": torch.randn(64, 5, 3), "evt": torch.ones(64, 5, 2), "vis": torch.randn(64, 5, 4),
+             "state": torch.zeros(64, 5, dtype=torch.long)}
+    state = torch.get_rng_state()
+    out = blank_windows(batch, 0.25, ("kin", "evt"), torch.Generator().manual_seed(1))
+    assert torch.equal(torch.get_rng_state(), state)  # no global draw
+    keep = torch.rand(64, generator=torch.Generator().manual_seed(1)) >= 0.25  # one draw a window, as by hand
+    for key in ("kin", "evt"):
+        assert torch.equal(out[key][keep], batch[key][keep]) and not out[key][~keep].any()
+    assert 0 < (~keep).sum() < 64 and out["vis"] is batch["vis"] and out["state"] is batch["state"]
+    assert blank_windows({"vis": batch["vis"]}, 0.5, ("kin", "evt"), torch.Generator()) == {"vis": batch["vis"]}
+
+
+def test_kin_dropout_trains_a_fused_model_its_own_way_and_resumes_exactly(tmp_path):
+    from tests.test_stisenet_training import synthetic_trial
+
+    data = [synthetic_trial(s, n_frames=60, technique="ab"[s % 2], images=True) for s in range(2)]
+    plain = train_config(model=tiny_config(modalities=("vis", "kin"), variant="na"), ckpt_every=3)
+    blanked = dataclasses.replace(plain, kin_dropout=0.5)
+    base = weights(train(plain, data, None, tmp_path / "plain", max_steps=6, progress=False))
+    straight = weights(train(blanked, data, None, tmp_path / "straight", max_steps=6, progress=False))
+    assert any(not torch.equal(base[k], straight[k]) for k in base)
+    train(blanked, data, None, tmp_path / "split", max_steps=3, progress=False)
+    resumed = weights(train(blanked, data, None, tmp_path / "split", max_steps=6, progress=False))
+    assert all(torch.equal(resumed[k], straight[k]) for k in straight)
+
+
+def test_kin_dropout_is_refused_where_nothing_reads_images_and_dropped_by_rows_of_one_input():
+    from eval.evaluate import model_config
+
+    with pytest.raises(ValueError, match=r"TrainConfig.kin_dropout is 0.5 for a model reading kin\+evt.*vis and kin"):
+        TrainConfig(model=tiny_config(), kin_dropout=0.5)
+    for value in (1.0, -0.1, True):
+        with pytest.raises(ValueError, match=r"TrainConfig.kin_dropout is .*use a probability in \[0, 1\)"):
+            TrainConfig(model=tiny_config(modalities=("vis", "kin")), kin_dropout=value)
+    base = TrainConfig(model=tiny_config(modalities=("vis", "kin", "evt")), kin_dropout=0.5)
+    assert model_config(base, "na", True, True).kin_dropout == 0.5
+    assert model_config(base, "na:vis", True, True).kin_dropout == 0.0
+    assert model_config(base, "na:kin+evt", True, True).kin_dropout == 0.0
+    assert model_config(base, "lstm", True, True).kin_dropout == 0.0
+
+
+def test_doctests():
+    import doctest
+
+    import stisenet.train
+
+    assert doctest.testmod(stisenet.train, raise_on_error=False).failed == 0
