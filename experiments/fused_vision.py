@@ -1,0 +1,140 @@
+"""Does the fused model read its images? Blanked kinematics (``kin_dropout``), and image sweeps that bite it.
+
+A fused NA (vision, kinematics, events) trained on nominal data learns the state from its
+kinematics alone: scored with every video frame black it loses nothing (experiments/results/vision.md),
+so no image, light, camera or tissue factor can move it, and a robustness test bed cannot tell a
+fused model that resists them from one that does not. ``kin_dropout`` (TrainConfig) blanks each
+training window's kinematics and events with probability p, so that the images must carry the state
+too. This experiment measures what it changes, with ``stise shift`` (:mod:`eval.shift`) on the
+invariance preset:
+
+- ``fused``: the vision-only NA (``na:vis``, the probe of experiments/sensitivity.py) and the fused NA,
+  trained on nominal data;
+- ``fused-kin-dropout``: the fused NA trained on the same data with ``{"kin_dropout": 0.5}``
+  (it shares the first call's training data, U-Net and test sweep, linked into its folder).
+
+Every model causal, ``--max-steps`` predictor updates (default 2400), 3 seeds, U-Net pre-trained for
+300 updates (experiments/vision.py's) and predicting the mask channel, the trunk frozen. Scored on the
+held-out surgeon_e's episodes (one per technique) at the nominal level and at severities 1, 3, 5 of the
+:data:`FACTORS` (those that cost the vision-only probe at least 10 points, experiments/results/sensitivity.md),
+and with the video blanked. The three models' robustness is then scored per seed in one table, against the
+plain fused NA (the CE reference), so the CE rows compare the two fused models directly.
+
+    python experiments/fused_vision.py --out runs/fused-vision
+
+Every step resumes when the script is run again. Writes experiments/results/fused_vision.{md,json,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from eval.seeds import machine
+from shift import _call, write_results  # experiments/shift.py: one stise-shift call, the tables and curves
+from vision import _blanked  # experiments/vision.py: a trial with its video black
+
+#: The image, light, camera and tissue factors that bite the vision-only probe (sensitivity.md).
+FACTORS = ("image.haze", "light.intensity", "tissue.color", "light.direction", "camera.pose", "camera.fov",
+           "image.noise", "image.vignette", "image.jpeg", "light.color_temperature")
+#: (call, TrainConfig fields, models trained); the second call reuses the first one's data.
+CALLS = (("fused", {}, "na:vis,na"), ("fused-kin-dropout", {"kin_dropout": 0.5}, "na"))
+DROPOUT_ROW = "na+kin_dropout"  # the second call's fused NA in the merged tables
+SHARED = ("test", "nominal/data", "nominal/unet")  # made by the first call, linked into the second's folder
+
+
+def _runs(folder: Path, seed: int, models: str) -> dict[str, Path]:
+    from eval.evaluate import run_name
+
+    return {m: folder / "nominal" / f"seed-{seed}" / "runs" / "split-test" / run_name(m, "causal")
+            for m in models.split(",")}
+
+
+def _blank_accuracy(run: Path, trials) -> float:
+    from eval.evaluate import score_predictor
+    from eval.predictor import RunPredictor
+    from stisenet.run import load_run
+
+    return score_predictor(RunPredictor(load_run(run)), [_blanked(t) for t in trials], run.name)["accuracy"]
+
+
+def _stat(values) -> list[float]:
+    return [round(float(np.mean(values)), 2), round(float(np.std(values)), 2)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/fused-vision")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--severities", default="1,3,5")
+    ap.add_argument("--max-steps", type=int, default=2400)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--preset", default="invariance", help="the dataset preset (its split must hold out surgeons)")
+    args = ap.parse_args()
+    out = Path(args.out)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    wall = 0.0
+    for i, (name, fields, models) in enumerate(CALLS):
+        folder = out / name
+        (folder / "nominal").mkdir(parents=True, exist_ok=True)
+        if i:
+            for part in SHARED:
+                if not (folder / part).exists():
+                    (folder / part).symlink_to((out / CALLS[0][0] / part).resolve())
+        config = folder / "train.json"
+        config.write_text(json.dumps(fields))
+        wall += _call(["shift", "--preset", args.preset, "--train", "nominal", "--models", models,
+                       "--train-config", str(config), "--factors", ",".join(FACTORS), "--severities", args.severities,
+                       "--seeds", args.seeds, "--max-steps", str(args.max_steps), "--unet-steps", "300",
+                       "--workers", str(args.workers), "--out", str(folder), "--no-progress"], folder)
+
+    import time
+
+    from eval.robustness import evaluate_robustness
+    from eval.shift import ROBUSTNESS_FILE, _robustness, aggregate, to_markdown
+    from stisenet.data import open_dataset
+
+    start = time.perf_counter()
+    first, second = (out / c[0] for c in CALLS)
+    sweep = first / "test"
+    nominal = list(open_dataset(sweep / "nominal"))
+    per_seed, blank = [], {"na": [], DROPOUT_ROW: []}
+    for seed in seeds:
+        runs = _runs(first, seed, CALLS[0][2]) | {DROPOUT_ROW: _runs(second, seed, "na")["na"]}
+        per_seed.append(_robustness(out / f"seed-{seed}-{ROBUSTNESS_FILE}", runs, sweep, "na", "cpu", False,
+                                    evaluate_robustness))
+        for row in blank:
+            blank[row].append(_blank_accuracy(runs[row], nominal))
+    wall += time.perf_counter() - start
+    result = aggregate({"nominal": per_seed}, reference="na", severities=[int(s) for s in args.severities.split(",")],
+                       seeds=seeds)
+    result.update(max_steps=args.max_steps, budget_unit="p1", settings=["causal"], test_per_combination=1,
+                  calls={name: fields for name, fields, _ in CALLS},
+                  blank={row: {"accuracy": _stat(v), "per_seed": [round(a, 2) for a in v]} for row, v in blank.items()},
+                  command="python experiments/fused_vision.py " + " ".join(sys.argv[1:]), wall_s=round(wall, 1),
+                  machine=machine(), generator_version=json.loads((sweep / "nominal" / "dataset.json").read_text())
+                  .get("generator_version"))
+    clean = {r["model"]: r for r in result["summary"]}
+    lines = ["", "## Does the fused NA read its images?", "",
+             f"Accuracy on the {len(nominal)} nominal test episodes as they are and with every video frame black "
+             f"(mean ± std over seeds {seeds}).", "",
+             "| model | TrainConfig | accuracy | video blanked |", "|---|---|---|---|"]
+    for row, fields in (("na", CALLS[0][1]), (DROPOUT_ROW, CALLS[1][1])):
+        c, b = clean[row], result["blank"][row]["accuracy"]
+        lines.append(f"| {row} | `{json.dumps(fields)}` | {c['clean']:.1f} ± {c['clean_std']:.1f} | "
+                     f"{b[0]:.1f} ± {b[1]:.1f} |")
+    text = to_markdown(dict(result, seeds=seeds)).replace(
+        "# Train clean, test shifted", "# Does the fused model read its images? Blanked kinematics and image sweeps",
+        1).replace("\n", f"\n\n`{result['command']}`: {wall / 60:.1f} min on {result['machine']}, generator "
+                         f"{result['generator_version']}, {args.max_steps} predictor updates per model; "
+                         f"`{DROPOUT_ROW}`: the fused NA trained with `kin_dropout` 0.5.\n", 1)
+    text = text.rstrip("\n") + "\n" + "\n".join(lines) + "\n"
+    write_results(result, text, "fused_vision")
+
+
+if __name__ == "__main__":
+    main()
