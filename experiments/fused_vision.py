@@ -15,7 +15,7 @@ invariance preset:
 
 Every model causal, ``--max-steps`` predictor updates (default 2400), 3 seeds, U-Net pre-trained for
 300 updates (experiments/vision.py's) and predicting the mask channel, the trunk frozen. Scored on the
-held-out surgeon_e's episodes (one per technique) at the nominal level and at severities 1, 3, 5 of the
+held-out surgeon_e's episodes (one per technique) at the nominal level and at severities 3 and 5 of the
 :data:`FACTORS` (those that cost the vision-only probe at least 10 points, experiments/results/sensitivity.md),
 and with the video blanked. The three models' robustness is then scored per seed in one table, against the
 plain fused NA (the CE reference), so the CE rows compare the two fused models directly.
@@ -70,7 +70,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/fused-vision")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--severities", default="1,3,5")
+    ap.add_argument("--severities", default="3,5")
     ap.add_argument("--max-steps", type=int, default=2400)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--preset", default="invariance", help="the dataset preset (its split must hold out surgeons)")
