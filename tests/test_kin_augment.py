@@ -22,10 +22,13 @@ def test_augmentation_by_hand_and_only_from_its_generator():
     assert torch.equal(kin, torch.arange(12, dtype=torch.float32).reshape(1, 4, 3))  # the input is not modified
 
 
-def test_augmented_training_differs_from_plain_and_resumes_exactly(tmp_path):
-    data = trials(range(2), n_frames=150)
-    plain = train_config(model=tiny_config(modalities="kin", variant="na"), ckpt_every=3)
-    aug = dataclasses.replace(plain, kin_noise=0.3, kin_scale=0.2, kin_offset=0.2)
+@pytest.mark.parametrize("modalities, n_frames, fields", [
+    ("kin", 150, {"kin_noise": 0.3, "kin_scale": 0.2, "kin_offset": 0.2}),  # the augmentation
+    (("vis", "kin"), 60, {"kin_dropout": 0.5})])  # blanked kinematics, on a fused model
+def test_augmented_training_differs_from_plain_and_resumes_exactly(tmp_path, modalities, n_frames, fields):
+    data = trials(range(2), n_frames=n_frames, images="vis" in modalities)
+    plain = train_config(model=tiny_config(modalities=modalities, variant="na"), ckpt_every=3)
+    aug = dataclasses.replace(plain, **fields)
     base = weights(train(plain, data, None, tmp_path / "plain", max_steps=6, progress=False))
     straight = weights(train(aug, data, None, tmp_path / "straight", max_steps=6, progress=False))
     assert any(not torch.equal(base[k], straight[k]) for k in base)
@@ -53,20 +56,6 @@ def test_blanked_windows_drop_kinematics_and_events_together_and_only_from_their
         assert torch.equal(out[key][keep], batch[key][keep]) and not out[key][~keep].any()
     assert 0 < (~keep).sum() < 64 and out["vis"] is batch["vis"] and out["state"] is batch["state"]
     assert blank_windows({"vis": batch["vis"]}, 0.5, ("kin", "evt"), torch.Generator()) == {"vis": batch["vis"]}
-
-
-def test_kin_dropout_trains_a_fused_model_its_own_way_and_resumes_exactly(tmp_path):
-    from tests.test_stisenet_training import synthetic_trial
-
-    data = [synthetic_trial(s, n_frames=60, technique="ab"[s % 2], images=True) for s in range(2)]
-    plain = train_config(model=tiny_config(modalities=("vis", "kin"), variant="na"), ckpt_every=3)
-    blanked = dataclasses.replace(plain, kin_dropout=0.5)
-    base = weights(train(plain, data, None, tmp_path / "plain", max_steps=6, progress=False))
-    straight = weights(train(blanked, data, None, tmp_path / "straight", max_steps=6, progress=False))
-    assert any(not torch.equal(base[k], straight[k]) for k in base)
-    train(blanked, data, None, tmp_path / "split", max_steps=3, progress=False)
-    resumed = weights(train(blanked, data, None, tmp_path / "split", max_steps=6, progress=False))
-    assert all(torch.equal(resumed[k], straight[k]) for k in straight)
 
 
 def test_kin_dropout_is_refused_where_nothing_reads_images_and_dropped_by_rows_of_one_input():
