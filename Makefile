@@ -23,10 +23,10 @@ demo: setup
 	$(VENV)/bin/stise demo
 
 # The suite runs its modules on TEST_WORKERS processes (pytest-xdist; default: one per core this process
-# may use, as nproc counts them: it honours CPU affinity, so a container's cpuset, where xdist's "auto"
-# counts the host's physical cores), each module whole on one of them, so its module-scoped fixtures are built once.
-# TEST_WORKERS=0 runs it in this process.
-TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo auto)
+# may use, as nproc counts them without the OpenMP limits it also honours: CPU affinity, so a container's
+# cpuset, where xdist's "auto" may count the host's cores), each module whole on one of them, so its
+# module-scoped fixtures are built once. TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= $(shell env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo auto)
 TEST_FLAGS   := -n $(TEST_WORKERS) --dist loadfile
 
 test: setup

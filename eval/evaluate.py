@@ -310,12 +310,26 @@ def _run(cfg, sets, run_dir: Path, max_steps: int, device, progress: bool, label
         resolved = ResolvedRun.from_data(cfg, train_trials, val_trials, 1)
         check_same_run(run_dir / CONFIG_FILE, resolved.to_dict(), where=str(run_dir), depth=1, ignore=("world_size",),
                        fix="pass another --out, or delete that folder to train it again")
+        _check_budget(run_dir, cfg, max_steps)
     else:
         if progress:  # which run the progress bar below belongs to
             print(f"{label} -> {run_dir}", flush=True)
         train(cfg, train_trials, val_trials, run_dir, max_steps=max_steps, device=device, progress=progress)
     modes = ("window", "stream") if cfg.model.causal else ("window",)
     return {mode: _score_run(run_dir, test_trials, mode) for mode in modes}
+
+
+def _check_budget(run_dir: Path, cfg, max_steps: int) -> None:
+    """Refuse to reuse a finished run trained for another budget than ``max_steps`` (an early-stopped
+    run counts as finished): its scores would stand under a budget it never had."""
+    from stisenet.train import run_summary
+    from stisenet.variants import updates_for_budget
+
+    done, wanted = run_summary(run_dir), updates_for_budget(max_steps, cfg.budget_unit, cfg.model)
+    if done["updates"] != wanted and not done["stopped_early"]:
+        raise ValueError(f"{run_dir} was trained for {done['updates']} updates and this evaluation asks for {wanted} "
+                         f"(--max-steps {max_steps} {cfg.budget_unit}); pass another --out, or the --max-steps it "
+                         "was made with")
 
 
 def _tables(scores: dict, names: list[str], settings, splits: list[Split]) -> list[dict]:

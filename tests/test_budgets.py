@@ -246,6 +246,19 @@ def test_evaluate_validates_on_training_trials_and_scores_the_best_checkpoint(tm
     assert folder_bytes(tmp_path / "eval") == before and folder_mtimes(tmp_path / "eval" / "runs") == stamps
 
 
+def test_evaluate_reuses_a_finished_run_only_at_its_own_budget(tmp_path):
+    data = trials(range(4), n_frames=90)
+    splits = make_splits(data, "kfold", k=2, seed=0)
+    base = train_config(model=tiny_config(variant="na"))
+    kwargs = dict(models=("na",), settings=("causal",), budget_unit="updates", progress=False)
+    result = evaluate(data, splits, base, tmp_path / "eval", max_steps=3, **kwargs)
+    before = folder_bytes(tmp_path / "eval")
+    with pytest.raises(ValueError, match=r"was trained for 3 updates and this evaluation asks for 5 \(--max-steps 5"):
+        evaluate(data, splits, base, tmp_path / "eval", max_steps=5, **kwargs)
+    assert folder_bytes(tmp_path / "eval") == before  # nothing rewritten: results.json still states 3
+    assert evaluate(data, splits, base, tmp_path / "eval", max_steps=3, **kwargs) == result
+
+
 def test_evaluate_cli_refuses_bad_budget_and_validation_flags(tmp_path, capsys):
     from conftest import fake_jigsaws
     from stisebench.cli import main

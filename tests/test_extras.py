@@ -75,5 +75,6 @@ def test_importing_umap_leaves_torchs_thread_count():
         return int(out.stdout.split()[-1])
 
     assert threads_after("from generators.extras import require; require('umap', 'umap')") == 1
-    if len(os.sched_getaffinity(0)) > 1:  # what it guards against: a bare import takes a thread per usable core
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if usable > 1:  # what it guards against: a bare import takes a thread per usable core
         assert threads_after("import umap") > 1

@@ -206,8 +206,12 @@ def test_bad_cotrain_calls_write_nothing(pretrained, tmp_path, capsys, verb, bad
 def test_evaluate_refuses_cotraining_it_cannot_do(pretrained, small_dataset, tmp_path, capsys):
     sim, _ = pretrained  # kinematics and events, no images
     knn = Path(__file__).resolve().parents[1] / "examples" / "byom" / "knn.py"
+    listed = tmp_path / "listed.json"
+    listed.write_text(json.dumps({"model": {"modalities": ["vis", "kin"]}}))
     for flags, message in ((["--models", "", "--model", f"{knn}:make"], "give --models too"),  # nothing would co-train
-                           (["--models", "na", "--modalities", "kin,vis"], "co-trained trial cotrain:")):
+                           (["--models", "na", "--modalities", "kin,vis"], "co-trained trial cotrain:"),
+                           (["--models", "na", "--config", str(listed)], "co-trained trial cotrain:"),
+                           (["--models", "na,na:vis"], "co-trained trial cotrain:")):  # a row's own inputs
         out = tmp_path / "eval"
         assert main(["evaluate", "--data", str(small_dataset), "--protocol", "kfold", "--k", "2", "--settings",
                      "causal", "--max-steps", "1", "--cotrain", str(sim), "--out", str(out), "--no-progress",
