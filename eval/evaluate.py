@@ -242,7 +242,8 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
         split's training trials mixed with them, one side repeated so that about F of the trial
         seconds are the split's (:func:`stisenet.transfer.cotraining_mix`); validation and test
         trials stay the split's own, and outside models get the split's trials alone. results.json
-        records ``cotrain``: the data, the share asked for and the range reached over the splits.
+        records ``cotrain``: the data, the share asked for and the range reached over the splits. A
+        row reading an input the co-trained trials lack raises ``ValueError`` before any work.
 
     Returns
     -------
@@ -256,6 +257,12 @@ def evaluate(trials: Sequence, splits: list[Split], base_config, out: str | Path
     by_id = {t.id: t for t in trials}
     mixed = [*trials, *(cotrain["trials"] if cotrain is not None else ())]  # what the runs' training trials hold
     has_events = all(t.events is not None and t.events.shape[1] > 0 for t in mixed)
+    if cotrain is not None:  # before any work: every input a row reads, the co-trained trials must hold
+        from stisenet.plan import check_modalities
+
+        for model in models:
+            row = model_config(base_config, model, True, has_events)  # the setting changes no input
+            check_modalities(cotrain["trials"], row.model.modalities, "co-trained", row.model.in_channels == 4)
     out = Path(out)
     scores: dict[tuple[str, str], list[dict]] = {}
     runs = []

@@ -30,13 +30,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
-
-import numpy as np
 
 from eval.seeds import machine
 from shift import _call, write_results  # experiments/shift.py: one stise-shift call, the tables and curves
-from vision import _blanked  # experiments/vision.py: a trial with its video black
+from vision import _blank_scores, _stat  # experiments/vision.py: scores with the video black; [mean, std]
 
 #: The image, light, camera and tissue factors that bite the vision-only probe (sensitivity.md).
 FACTORS = ("image.haze", "light.intensity", "tissue.color", "light.direction", "camera.pose", "camera.fov",
@@ -52,18 +51,6 @@ def _runs(folder: Path, seed: int, models: str) -> dict[str, Path]:
 
     return {m: folder / "nominal" / f"seed-{seed}" / "runs" / "split-test" / run_name(m, "causal")
             for m in models.split(",")}
-
-
-def _blank_accuracy(run: Path, trials) -> float:
-    from eval.evaluate import score_predictor
-    from eval.predictor import RunPredictor
-    from stisenet.run import load_run
-
-    return score_predictor(RunPredictor(load_run(run)), [_blanked(t) for t in trials], run.name)["accuracy"]
-
-
-def _stat(values) -> list[float]:
-    return [round(float(np.mean(values)), 2), round(float(np.std(values)), 2)]
 
 
 def main() -> None:
@@ -92,8 +79,6 @@ def main() -> None:
                        "--seeds", args.seeds, "--max-steps", str(args.max_steps), "--unet-steps", "300",
                        "--workers", str(args.workers), "--out", str(folder), "--no-progress"], folder)
 
-    import time
-
     from eval.robustness import evaluate_robustness
     from eval.shift import ROBUSTNESS_FILE, _robustness, aggregate, to_markdown
     from stisenet.data import open_dataset
@@ -108,7 +93,7 @@ def main() -> None:
         per_seed.append(_robustness(out / f"seed-{seed}-{ROBUSTNESS_FILE}", runs, sweep, "na", "cpu", False,
                                     evaluate_robustness))
         for row in blank:
-            blank[row].append(_blank_accuracy(runs[row], nominal))
+            blank[row].append(_blank_scores(runs[row], nominal)["accuracy"])
     wall += time.perf_counter() - start
     result = aggregate({"nominal": per_seed}, reference="na", severities=[int(s) for s in args.severities.split(",")],
                        seeds=seeds)

@@ -98,14 +98,13 @@ def _blanked(trial):
                                mask_loader=lambda: np.zeros(shape[:3], np.uint8))
 
 
-def _blank_scores(run_dir: Path, data: Path) -> dict:
+def _blank_scores(run_dir: Path, trials) -> dict:
+    """The run's scores on ``trials`` with their video blanked (:func:`_blanked`)."""
     from eval.evaluate import score_predictor
     from eval.predictor import RunPredictor
-    from stisenet.data import open_dataset
     from stisenet.run import load_run
 
-    test = [_blanked(t) for t in open_dataset(data, split="test")]
-    return score_predictor(RunPredictor(load_run(run_dir)), test, run_dir.name)
+    return score_predictor(RunPredictor(load_run(run_dir)), [_blanked(t) for t in trials], run_dir.name)
 
 
 def _measure(result: dict, data: Path, folder: Path, config: dict, models, steps: int, seeds) -> tuple[dict, dict]:
@@ -177,7 +176,10 @@ def main() -> None:
                                 "summary": summary, "stream": stream})
     summary, stream = _measure(result, data, out / "inputs", {**base, "model": model}, INPUT_MODELS,
                                args.max_steps, seeds)
-    blank = [_blank_scores(out / "inputs" / f"seed-{seed}" / "runs" / "split-test" / "na-causal", data)
+    from stisenet.data import open_dataset
+
+    test = list(open_dataset(data, split="test"))
+    blank = [_blank_scores(out / "inputs" / f"seed-{seed}" / "runs" / "split-test" / "na-causal", test)
              for seed in seeds]
     result["final"] = {"max_steps": args.max_steps, "summary": summary, "stream": stream,
                        "blank": {k: _stat([b[k] for b in blank]) for k in METRICS}}

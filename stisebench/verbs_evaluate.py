@@ -108,10 +108,10 @@ def _evaluate(args) -> int:
     from eval.predictor import check_signature, load_factory, spec_name, unique_names
     from eval.protocols import make_splits
     from stisenet.data import open_dataset
-    from stisenet.plan import (check_modalities, cotraining_share, cotraining_trials, dataset_image_side,
-                               default_image_size, default_modalities)
+    from stisenet.plan import (cotraining_share, cotraining_trials, dataset_image_side, default_image_size,
+                               default_modalities)
     from stisenet.train import TrainConfig
-    from stisenet.variants import BASELINES, VARIANTS
+    from stisenet.variants import VARIANTS
 
     models = [m for m in args.models.split(",") if m]
     specs = [spec for item in args.model for spec in parse_list(item, str)]
@@ -172,12 +172,6 @@ def _evaluate(args) -> int:
     mixed = trials + (cotrain["trials"] if cotrain else [])  # the inputs every run's training trials offer
     if args.modalities or "modalities" not in d.get("model", {}):
         d.setdefault("model", {})["modalities"] = args.modalities or ",".join(default_modalities(mixed))
-    if cotrain is not None:  # every input a row reads, the co-trained trials must hold (evt: rows drop it)
-        value = d["model"]["modalities"]
-        shared = {str(m).strip() for m in (value.split(",") if isinstance(value, str) else value)} - {"evt"}
-        rows = [parse_model(m) for m in models]
-        needed = set().union(*({"kin"} if variant in BASELINES else set(own or shared) for variant, own in rows))
-        check_modalities(cotrain["trials"], sorted(needed), "co-trained", d["model"].get("in_channels", 4) == 4)
     reads_images = "vis" in str(d["model"]["modalities"]) or any(
         "vis" in m.partition(":")[2] for m in models)
     if reads_images and "image_size" not in d["model"] and not args.data.startswith("jigsaws:"):
