@@ -78,10 +78,14 @@ class RunPredictor:
     mode : {"window", "stream"}, optional
         How whole trials are read (:mod:`stisenet.run`); default the run's ``inference``. Kept,
         resolved, as the attribute ``inference``.
+    blank : tuple of str, optional
+        Modalities whose input is set to 0 on every frame (:meth:`stisenet.run.RunModel.trial_outputs`):
+        the run scored without its kinematics, events or visual features.
     """
 
-    def __init__(self, run, *, batch_size: int = 64, mode: str | None = None):
-        self.run, self.batch_size = run, batch_size
+    def __init__(self, run, *, batch_size: int = 64, mode: str | None = None, blank: tuple[str, ...] = ()):
+        run.check_blank(blank)
+        self.run, self.batch_size, self.blank = run, batch_size, tuple(blank)
         self.inference = run.resolve_mode(mode)
         config = run.model.config
         self.state_names = list(run.state_names)
@@ -97,7 +101,8 @@ class RunPredictor:
         from stisenet.windows import model_frame_of
 
         keys = ("logits", "e1", "e2") if has_codes(self) else ("logits",)
-        out = self.run.trial_outputs(trial, keys, batch_size=self.batch_size, model_rate=True, mode=self.inference)
+        out = self.run.trial_outputs(trial, keys, batch_size=self.batch_size, model_rate=True, mode=self.inference,
+                                      blank=self.blank)
         self._last = (trial, {k: out[k].float().cpu().numpy() for k in keys[1:]})
         frame = model_frame_of(trial.n_frames, trial.meta["fps"], self.code_fps)
         return out["logits"].float().cpu().numpy()[frame]

@@ -122,6 +122,14 @@ class RunModel(nn.Module):
             require_causal(self.model.config)
         return mode
 
+    def check_blank(self, blank: tuple[str, ...]) -> None:
+        """Raise ValueError unless ``blank`` is a sequence of modalities the run reads (:meth:`trial_outputs`)."""
+        if isinstance(blank, str):
+            raise ValueError(f"blank={blank!r} is a string: pass a tuple of modalities, e.g. ({blank!r},)")
+        unread = [m for m in blank if m not in self.spec.modalities]
+        if unread:
+            raise ValueError(f"cannot blank {unread}: the run reads {list(self.spec.modalities)}")
+
     @torch.no_grad()
     def trial_logits(self, trial: Trial, *, batch_size: int = 64, mode: str | None = None) -> torch.Tensor:
         """State logits of every frame of a trial, at the trial's own frame rate.
@@ -152,7 +160,7 @@ class RunModel(nn.Module):
     @torch.no_grad()
     def trial_outputs(self, trial: Trial, keys: tuple[str, ...] = ("logits", "e1", "e2"), *,
                       batch_size: int = 64, model_rate: bool = False,
-                      mode: str | None = None) -> dict[str, torch.Tensor]:
+                      mode: str | None = None, blank: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
         """Per-frame tensors of StiseNet's output dict (``logits``, ``e1``, ``e2``, ``H`` ...) for a whole trial.
 
         In window mode each model frame is read from one window (see the module notes): for a
@@ -173,6 +181,11 @@ class RunModel(nn.Module):
             per frame of the trial.
         mode : {"window", "stream"}, optional
             Inference mode; default the run's ``inference``.
+        blank : tuple of str, optional
+            Modalities of the run (``"kin"``, ``"evt"``, ``"vis"``) whose input is set to 0 on every
+            frame: the normalised kinematics or events (as ``TrainConfig.kin_dropout`` blanks a
+            training window), or the visual trunk's features. A test-time ablation: how far the
+            model leans on the other inputs.
 
         Returns
         -------
@@ -184,14 +197,18 @@ class RunModel(nn.Module):
         ------
         ValueError
             If the trial has no frames, the model does not produce one of ``keys``, or ``mode`` is
-            unknown or "stream" for a non-causal run.
+            unknown or "stream" for a non-causal run, or ``blank`` names a modality the run does not read.
         """
         if trial.n_frames == 0:
             raise ValueError(f"trial {trial.id!r} has no frames")
         self._check_outputs(keys)
+        self.check_blank(blank)
         mode = self.resolve_mode(mode)
         device = next(self.parameters()).device
         inputs, n = self._sequence(trial, batch_size, device)
+        for m in blank:
+            key = "vis_features" if m == "vis" else m
+            inputs[key] = torch.zeros_like(inputs[key])
         if mode == "stream":
             streamed = self.model.stream({k: v[None] for k, v in inputs.items()})[0]  # (1, n, D) each
             out = {k: streamed[k][0] for k in keys}

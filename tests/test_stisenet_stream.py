@@ -178,6 +178,34 @@ def test_a_stream_run_streams_by_default_and_modes_are_checked(tmp_path, causal_
         load_run(tmp_path / "nc").predict_trial(trial, mode="stream")
 
 
+def test_blanked_inputs_are_zero_after_normalisation_and_checked(causal_run):
+    from eval.predictor import RunPredictor
+
+    run = load_run(causal_run)
+    a, b = synthetic_trial(63, n_frames=90), synthetic_trial(64, n_frames=90)
+    both = ("kin", "evt")
+    blanked = run.trial_outputs(a, ("logits",), blank=both)["logits"]
+    # nothing of the trial is left, so another trial of the same length gives the same logits
+    torch.testing.assert_close(run.trial_outputs(b, ("logits",), blank=both)["logits"], blanked)
+    seq = run.spec.encode(a)
+    n = len(seq["state"])
+    zeros = {k: torch.zeros(seq[k].shape) for k in both}  # the model's inputs, after normalisation
+    torch.testing.assert_close(run._windowed(zeros, n, ("logits",), 64)["logits"],
+                               run.trial_outputs(a, ("logits",), blank=both, model_rate=True)["logits"])
+    streamed = run.model.stream({k: v[None] for k, v in zeros.items()})[0]["logits"][0]  # (n, C), zero inputs
+    torch.testing.assert_close(run.trial_outputs(a, ("logits",), blank=both, model_rate=True, mode="stream")["logits"],
+                               streamed)
+    assert not torch.allclose(run.trial_outputs(a, ("logits",), blank=("evt",))["logits"], run.trial_logits(a))
+    with pytest.raises(ValueError, match=r"cannot blank \['vis'\]: the run reads \['kin', 'evt'\]"):
+        run.trial_outputs(a, blank=("vis",))
+    with pytest.raises(ValueError, match=r"blank='kin' is a string: pass a tuple of modalities, e.g. \('kin',\)"):
+        run.trial_outputs(a, blank="kin")
+    with pytest.raises(ValueError, match=r"cannot blank \['vis'\]"):
+        RunPredictor(run, blank=("vis",))
+    logits = RunPredictor(run, blank=both).predict(a)
+    np.testing.assert_allclose(logits, blanked.numpy(), atol=1e-6)
+
+
 # long-chunk training -----------------------------------------------------------------------------
 
 def test_short_trials_are_whole_windows_padded_in_their_batch():
