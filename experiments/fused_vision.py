@@ -16,9 +16,12 @@ invariance preset:
 Every model causal, ``--max-steps`` predictor updates (default 2400), 3 seeds, U-Net pre-trained for
 300 updates (experiments/vision.py's) and predicting the mask channel, the trunk frozen. Scored on the
 held-out surgeon_e's episodes (one per technique) at the nominal level and at severities 3 and 5 of the
-:data:`FACTORS` (those that cost the vision-only probe at least 10 points, experiments/results/sensitivity.md),
-and with the video blanked. The three models' robustness is then scored per seed in one table, against the
-plain fused NA (the CE reference), so the CE rows compare the two fused models directly.
+:data:`FACTORS` (those that cost the vision-only probe at least 10 points, experiments/results/sensitivity.md)
+and of the :data:`KIN_FACTORS`; then, per :data:`BLANKS`, with the video blanked (every frame black), with
+the kinematics and events blanked (set to 0 after normalisation, as ``kin_dropout`` blanks a training
+window), and at severity 5 of kinematics.noise with the video blanked. The three models' robustness is
+scored per seed in one table, against the plain fused NA (the CE reference), so the CE rows compare the
+two fused models directly; its mCE and mean perturbed accuracy cover all 12 factors.
 
     python experiments/fused_vision.py --out runs/fused-vision
 
@@ -43,6 +46,12 @@ FACTORS = ("image.haze", "light.intensity", "tissue.color", "light.direction", "
 #: (call, TrainConfig fields, models trained); the second call reuses the first one's data.
 CALLS = (("fused", {}, "na:vis,na"), ("fused-kin-dropout", {"kin_dropout": 0.5}, "na"))
 DROPOUT_ROW = "na+kin_dropout"  # the second call's fused NA in the merged tables
+#: The kinematic factors: what a fused model that reads its images could resist better.
+KIN_FACTORS = ("kinematics.noise", "kinematics.bias")
+#: Scores with inputs blanked: column -> (test dataset of the sweep, video black, model inputs set to 0).
+#: The last asks where a fused model's resistance to kinematic noise comes from: its images, or not.
+BLANKS = {"video blanked": ("nominal", True, ()), "kinematics blanked": ("nominal", False, ("kin", "evt")),
+          "kinematics.noise s5, video blanked": ("kinematics.noise=s5", True, ())}
 SHARED = ("test", "nominal/data", "nominal/unet")  # made by the first call, linked into the second's folder
 
 
@@ -75,7 +84,7 @@ def main() -> None:
         config = folder / "train.json"
         config.write_text(json.dumps(fields))
         wall += _call(["shift", "--preset", args.preset, "--train", "nominal", "--models", models,
-                       "--train-config", str(config), "--factors", ",".join(FACTORS), "--severities", args.severities,
+                       "--train-config", str(config), "--factors", ",".join(FACTORS + KIN_FACTORS), "--severities", args.severities,
                        "--seeds", args.seeds, "--max-steps", str(args.max_steps), "--unet-steps", "300",
                        "--workers", str(args.workers), "--out", str(folder), "--no-progress"], folder)
 
@@ -87,31 +96,37 @@ def main() -> None:
     first, second = (out / c[0] for c in CALLS)
     sweep = first / "test"
     nominal = list(open_dataset(sweep / "nominal"))
-    per_seed, blank = [], {"na": [], DROPOUT_ROW: []}
+    blank_data = {name: list(open_dataset(sweep / d)) for name, (d, _, _) in BLANKS.items() if (sweep / d).is_dir()}
+    per_seed, blank = [], {row: {name: [] for name in blank_data} for row in ("na", DROPOUT_ROW)}
     for seed in seeds:
         runs = _runs(first, seed, CALLS[0][2]) | {DROPOUT_ROW: _runs(second, seed, "na")["na"]}
         per_seed.append(_robustness(out / f"seed-{seed}-{ROBUSTNESS_FILE}", runs, sweep, "na", "cpu", False,
                                     evaluate_robustness))
-        for row in blank:
-            blank[row].append(_blank_scores(runs[row], nominal)["accuracy"])
+        for row, scores in blank.items():
+            for name, trials in blank_data.items():
+                _, video, inputs = BLANKS[name]
+                scores[name].append(_blank_scores(runs[row], trials, video=video, blank=inputs)["accuracy"])
     wall += time.perf_counter() - start
     result = aggregate({"nominal": per_seed}, reference="na", severities=[int(s) for s in args.severities.split(",")],
                        seeds=seeds)
     result.update(max_steps=args.max_steps, budget_unit="p1", settings=["causal"], test_per_combination=1,
                   calls={name: fields for name, fields, _ in CALLS},
-                  blank={row: {"accuracy": _stat(v), "per_seed": [round(a, 2) for a in v]} for row, v in blank.items()},
+                  blank={row: {name: {"accuracy": _stat(v), "per_seed": [round(a, 2) for a in v]}
+                               for name, v in scores.items()} for row, scores in blank.items()},
                   command="python experiments/fused_vision.py " + " ".join(sys.argv[1:]), wall_s=round(wall, 1),
                   machine=machine(), generator_version=json.loads((sweep / "nominal" / "dataset.json").read_text())
                   .get("generator_version"))
     clean = {r["model"]: r for r in result["summary"]}
     lines = ["", "## Does the fused NA read its images?", "",
-             f"Accuracy on the {len(nominal)} nominal test episodes as they are and with every video frame black "
-             f"(mean ± std over seeds {seeds}).", "",
-             "| model | TrainConfig | accuracy | video blanked |", "|---|---|---|---|"]
+             f"Accuracy on the {len(nominal)} nominal test episodes as they are, with every video frame black, and "
+             f"with the kinematics and events set to 0 after normalisation; and on the episodes at severity 5 of "
+             f"kinematics.noise with every video frame black (where swept; mean ± std over seeds {seeds}).", "",
+             "| model | TrainConfig | accuracy | " + " | ".join(blank_data) + " |",
+             "|---|---|---|" + "---|" * len(blank_data)]
     for row, fields in (("na", CALLS[0][1]), (DROPOUT_ROW, CALLS[1][1])):
-        c, b = clean[row], result["blank"][row]["accuracy"]
-        lines.append(f"| {row} | `{json.dumps(fields)}` | {c['clean']:.1f} ± {c['clean_std']:.1f} | "
-                     f"{b[0]:.1f} ± {b[1]:.1f} |")
+        c = clean[row]
+        lines.append(f"| {row} | `{json.dumps(fields)}` | {c['clean']:.1f} ± {c['clean_std']:.1f} | " + " | ".join(
+            "{:.1f} ± {:.1f}".format(*result["blank"][row][name]["accuracy"]) for name in blank_data) + " |")
     text = to_markdown(dict(result, seeds=seeds)).replace(
         "# Train clean, test shifted", "# Does the fused model read its images? Blanked kinematics and image sweeps",
         1).replace("\n", f"\n\n`{result['command']}`: {wall / 60:.1f} min on {result['machine']}, generator "

@@ -98,13 +98,15 @@ def _blanked(trial):
                                mask_loader=lambda: np.zeros(shape[:3], np.uint8))
 
 
-def _blank_scores(run_dir: Path, trials) -> dict:
-    """The run's scores on ``trials`` with their video blanked (:func:`_blanked`)."""
+def _blank_scores(run_dir: Path, trials, *, video: bool = True, blank: tuple[str, ...] = ()) -> dict:
+    """The run's scores on ``trials`` with their video blanked (:func:`_blanked`; unless ``video`` is
+    False) and the model inputs ``blank`` set to 0 (:class:`eval.predictor.RunPredictor`'s ``blank``)."""
     from eval.evaluate import score_predictor
     from eval.predictor import RunPredictor
     from stisenet.run import load_run
 
-    return score_predictor(RunPredictor(load_run(run_dir)), [_blanked(t) for t in trials], run_dir.name)
+    trials = [_blanked(t) for t in trials] if video else list(trials)
+    return score_predictor(RunPredictor(load_run(run_dir), blank=blank), trials, run_dir.name)
 
 
 def _measure(result: dict, data: Path, folder: Path, config: dict, models, steps: int, seeds) -> tuple[dict, dict]:
