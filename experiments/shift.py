@@ -8,9 +8,10 @@ episodes, one per technique, at the nominal level and at severities 1, 3, 5 of e
   distribution), ``--random-seeds`` seeds (default 1: the CPU budget).
 
 Models: vision-only NA, kinematics-only NA, fused NA (the CE reference), NO and StiseNet (fused),
-causal, ``--max-steps`` predictor updates each (StiseNet and NO: the paper's recipe,
-``{"model": {"recipe": "paper"}}``, so 6x the updates under its 1:5 schedule; the table was made
-before the recipe search of experiments/recipes.py). Visual models: a U-Net pre-trained per regime (150 updates) initialises the frozen trunk
+causal, ``--max-steps`` predictor updates each (StiseNet and NO: the default recipe of
+experiments/recipes.py, 1:5 with gamma = delta = 0.1, so 6x the updates under its 1:5 schedule;
+``--recipe paper`` trains them with the paper's, ``{"model": {"recipe": "paper"}}``, as the table
+of generator 0.5.0 was). Visual models: a U-Net pre-trained per regime (150 updates) initialises the frozen trunk
 and predicts the mask channel.
 
     python experiments/shift.py --out runs/shift-exp
@@ -94,13 +95,16 @@ def main() -> None:
     ap.add_argument("--severities", default="1,3,5")
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--recipe", choices=("default", "paper"), default="default",
+                    help="StiseNet's and NO's training recipe (experiments/results/recipes.md)")
     ap.add_argument("--tables-only", action="store_true",
                     help="rebuild the merged tables and figure from the finished calls' shift.json, running nothing")
     args = ap.parse_args()
     out = Path(args.out)
-    recipe = out / "train.json"  # the recipe the committed table was made with (it predates the search)
+    recipe = out / "train.json"
     recipe.parent.mkdir(parents=True, exist_ok=True)
-    recipe.write_text(json.dumps({"model": {"recipe": "paper"}}))
+    if not args.tables_only:  # the finished calls' own recipe stays
+        recipe.write_text(json.dumps({"model": {"recipe": "paper"}} if args.recipe == "paper" else {}))
     common = ["--preset", "invariance", "--train-config", str(recipe), "--severities", args.severities, "--max-steps", str(args.max_steps),
               "--workers", str(args.workers), "--no-progress"]
     calls = [("nominal", args.seeds)] + ([("random", args.random_seeds)] if args.random_seeds else [])
@@ -124,12 +128,16 @@ def main() -> None:
 
     merged["sensitivity"] = sensitivity(merged)
     argv = [a for a in sys.argv[1:] if a != "--tables-only"]
+    version = json.loads((out / "nominal" / "test" / "nominal" / "dataset.json").read_text())["generator_version"]
     merged.update(command="python experiments/shift.py " + " ".join(argv), wall_s=round(wall, 1),
-                  machine=machine())
+                  machine=machine(), generator_version=version, recipe=json.loads(recipe.read_text()))
     from eval.shift import to_markdown
 
     text = to_markdown(dict(merged, seeds=[f"{r}: {s}" for r, s in merged["seeds"].items()]))
-    text = text.replace("\n", f"\n\n`{merged['command']}`: {wall / 60:.1f} min on {merged['machine']}.\n", 1)
+    text = text.replace("\n", f"\n\n`{merged['command']}`: {wall / 60:.1f} min on {merged['machine']}, generator "
+                              f"{version}, {args.max_steps} predictor updates per model; StiseNet's and NO's "
+                              f"recipe: {merged['recipe'].get('model', {}).get('recipe', 'default')} "
+                              f"(`{recipe.read_text()}` as --train-config).\n", 1)
     write_results(merged, text, "shift")
 
 
