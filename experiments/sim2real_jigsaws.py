@@ -40,7 +40,9 @@ std, 95 % half-width].
     python experiments/sim2real_jigsaws.py --jigsaws /path/to/JIGSAWS/Suturing --out runs/sim2real
 
 ``--config FILE`` adds TrainConfig fields to RECIPE for every run (pretraining included), e.g.
-``{"model": {"n_kin": 64, "t_obs": 40}}``; ``--name`` names the result files it copies.
+``{"model": {"n_kin": 64, "t_obs": 40}}``; ``--finetune-config FILE`` adds fields to the runs that start
+from the sim-pretrained weights only, e.g. ``{"freeze": ["extractors.kin"]}`` (the pretrained kinematic
+extractor kept fixed while the rest is tuned on the real trials); ``--name`` names the result files it copies.
 
 ``--kin-frame camera`` adds ``"kin_frame": "camera"`` to the recipe: the simulated PSM kinematics
 are re-expressed in the endoscope's camera frame with JIGSAWS' apparent axis conventions
@@ -108,10 +110,10 @@ COTRAINED = ("co-trained", "pretrained-co-trained")  # train on the real trials 
 METRICS = ("accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
 
-def _recipe(args) -> dict:
-    """RECIPE with ``--config``'s fields added (its ``model`` fields merged into RECIPE's), and ``kin_frame``
-    where ``--kin-frame`` names another frame than the recorded one."""
-    recipe = _merge(RECIPE, args.config_fields or {})
+def _recipe(args, fields: dict | None = None) -> dict:
+    """RECIPE with ``--config``'s fields (or ``fields``) added (their ``model`` fields merged into RECIPE's),
+    and ``kin_frame`` where ``--kin-frame`` names another frame than the recorded one."""
+    recipe = _merge(RECIPE, (args.config_fields if fields is None else fields) or {})
     return recipe if args.kin_frame == "recorded" else {**recipe, "kin_frame": args.kin_frame}
 
 
@@ -120,8 +122,10 @@ def _config(seed: int, recipe: dict, **fields) -> TrainConfig:
     return TrainConfig(**{**recipe, "model": model, "seed": seed, **fields})
 
 
-def _run(out: Path, trials, test, steps: int, seed: int, pretrained: Path | None, recipe: dict) -> dict:
-    """Train (scratch, or fine-tune from ``pretrained``) on ``trials`` and score on ``test``; cached in scores.json."""
+def _run(out: Path, trials, test, steps: int, seed: int, pretrained: Path | None, recipe: dict,
+         finetune: dict | None = None) -> dict:
+    """Train (scratch, or fine-tune from ``pretrained`` with ``finetune``'s fields added to ``recipe``) on
+    ``trials`` and score on ``test``; cached in scores.json."""
     done = out / "scores.json"
     if done.exists():
         return json.loads(done.read_text())
@@ -129,6 +133,7 @@ def _run(out: Path, trials, test, steps: int, seed: int, pretrained: Path | None
     if pretrained is not None:
         source = json.loads((pretrained / "config.json").read_text())["state_names"]
         extra = {"init_from": str(pretrained.resolve()), "head_map": head_map(source, list(trials[0].state_names))}
+        recipe = _merge(recipe, finetune or {})
     train(_config(seed, recipe, **extra), trials, None, out, max_steps=steps, progress=False)
     model = load_run(out)
     scores = score_trials([model.predict_trial(t) for t in test], [t.state for t in test])
@@ -168,10 +173,10 @@ def _measure(args, out: Path, trials, sim_trials) -> dict:
             return _run(folder, train_trials, test, args.cotrain_steps, seed, None, recipe)
         start = pre if name in PRETRAINED else None
         if name not in COTRAINED:
-            return _run(folder, train_trials, test, args.steps, seed, start, recipe)
+            return _run(folder, train_trials, test, args.steps, seed, start, recipe, args.finetune_fields)
         mixed, share = cotraining_mix(train_trials, sim_gestures, args.real_share)
         shares.append(share)
-        return _run(folder, mixed, test, args.cotrain_steps, seed, start, recipe)
+        return _run(folder, mixed, test, args.cotrain_steps, seed, start, recipe, args.finetune_fields)
 
     for seed in _seeds(args):
         pre = _pretrain(out, sim_trials, args.pretrain_steps, seed, recipe) if set(PRETRAINED) & set(args.models) else None
@@ -249,6 +254,8 @@ def _markdown(res: dict) -> str:
              f"real data per run (the same from scratch and when fine-tuning); "
              + (f"pretraining {res['pretrain_steps']} updates on {sim}. " if set(PRETRAINED) & set(models)
                 else f"the simulated data: {sim}. ")
+             + (f"Runs from the pretrained weights add `{json.dumps(res['finetune'])}` to the recipe. "
+                if res.get("finetune") else "")
              + (f"Co-trained: {res['cotrain_steps']} updates on the real trials mixed with the simulated ones, "
                 f"relabelled into gestures, at a real share of {res['real_share']} (reached: "
                 f"{res['real_share_reached'][0]:.2f} to {res['real_share_reached'][1]:.2f} of the trial seconds)"
@@ -314,6 +321,8 @@ def main() -> None:
                     help="co-trained: the share of real windows in its training mix (default 0.5)")
     ap.add_argument("--config", help="JSON file of TrainConfig fields added to RECIPE for every run, pretraining "
                     "included (its \"model\" fields merged into RECIPE's)")
+    ap.add_argument("--finetune-config", help="JSON file of TrainConfig fields added for the runs that start from "
+                    "the sim-pretrained weights only, e.g. {\"freeze\": [\"extractors.kin\"]}")
     ap.add_argument("--name", help="file name (without suffix) of the copies under experiments/results/ (default: "
                     "sim2real_jigsaws, then -<kin-frame> unless recorded, then -users with --measure users)")
     args = ap.parse_args()
@@ -330,17 +339,12 @@ def main() -> None:
         print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)
         raise SystemExit(2)
     args.cotrain_steps = round(args.steps / args.real_share)  # co-trained's and scratch-long's: as many real windows
-    args.config_fields = None  # --config's fields, read once
-    if args.config:
-        try:
-            args.config_fields = json.loads(Path(args.config).read_text())
-            if not isinstance(args.config_fields, dict) or not isinstance(args.config_fields.get("model", {}), dict):
-                raise ValueError("not a JSON object of TrainConfig fields")
-            _config(0, _recipe(args))  # TrainConfig's own checks, before any work
-        except (OSError, ValueError, TypeError) as e:
-            print(f"error: --config {args.config}: {e}; pass a JSON object of TrainConfig fields, e.g. "
-                  '{"model": {"t_obs": 40}}', file=sys.stderr)
-            raise SystemExit(2)
+    args.config_fields = _fields(args, "config", lambda fields: _recipe(args, fields))  # --config's fields, read once
+    args.finetune_fields = _fields(args, "finetune_config", lambda fields: _merge(_recipe(args), fields))
+    if args.finetune_fields is not None and not set(PRETRAINED) & set(args.models):
+        print(f"error: --finetune-config {args.finetune_config}: no model of --models starts from the pretrained "
+              f"weights; add one of {', '.join(PRETRAINED)} or leave it out", file=sys.stderr)
+        raise SystemExit(2)
     if args.name is not None and (not args.name or "/" in args.name or args.name.startswith(".")):
         print(f"error: --name {args.name!r} is not a plain file name; pass e.g. sim2real_jigsaws-mine", file=sys.stderr)
         raise SystemExit(2)
@@ -353,11 +357,17 @@ def main() -> None:
     setup = {"recipe": _recipe(args), "steps": args.steps, "pretrain_steps": args.pretrain_steps, "sim": args.sim}
     if {*COTRAINED, "scratch-long"} & set(args.models):
         setup["real_share"] = args.real_share
+    if set(PRETRAINED) & set(args.models):
+        setup["finetune"] = args.finetune_fields or {}
     stored = out / "setup.json"
     before = json.loads(stored.read_text()) if stored.exists() else {}
-    if any(before[k] != v for k, v in setup.items() if k in before):  # a key only one side has: runs it never made
-        print(f"error: {out} holds runs of another setup ({stored.read_text().strip()}); pass another --out or "
-              "the same recipe and budgets", file=sys.stderr)
+    if "finetune" not in before and any((out / m).is_dir() for m in PRETRAINED):
+        before["finetune"] = {}  # runs from the pretrained weights made before the option: without it
+    differ = [k for k, v in setup.items() if k in before and before[k] != v]  # a key only one side has: runs it never made
+    if differ:
+        print(f"error: {out} holds runs of another setup (its {', '.join(differ)}: "
+              f"{json.dumps({k: before[k] for k in differ})}); pass another --out or the same recipe and budgets",
+              file=sys.stderr)
         raise SystemExit(2)
     stored.write_text(json.dumps(before | setup))
     start = time.perf_counter()
@@ -382,6 +392,8 @@ def main() -> None:
     users = res["users"]
     if {*COTRAINED, "scratch-long"} & set(args.models):
         res |= {"real_share": args.real_share, "cotrain_steps": args.cotrain_steps}
+    if args.finetune_fields is not None:
+        res["finetune"] = args.finetune_fields
     res |= {"steps": args.steps, "pretrain_steps": args.pretrain_steps, "seeds": args.seeds, "recipe": _recipe(args),
             "n_sim_trials": len(sim), "generator_version": json.loads((sim_dir / "dataset.json").read_text())
             .get("generator_version"), "n_train_trials_all": min(sum(t.meta["surgeon"] != u for t in trials) for u in users),
@@ -401,6 +413,26 @@ def main() -> None:
         _plot(curves, results_dir / ("sim2real_data_efficiency.png" if stem == "sim2real_jigsaws"
                                      else f"{stem}_data_efficiency.png"))
     print(text)
+
+
+def _fields(args, name: str, recipe) -> dict | None:
+    """The TrainConfig fields of the JSON file that option ``name`` names (None without it), checked by
+    TrainConfig itself on ``recipe(fields)``, the recipe its runs will train with, before any work; a bad
+    file exits 2 with a one-line error."""
+    path = getattr(args, name)
+    if not path:
+        return None
+    flag = "--" + name.replace("_", "-")
+    try:
+        fields = json.loads(Path(path).read_text())
+        if not isinstance(fields, dict) or not isinstance(fields.get("model", {}), dict):
+            raise ValueError("not a JSON object of TrainConfig fields")
+        _config(0, recipe(fields))
+    except (OSError, ValueError, TypeError) as e:
+        print(f"error: {flag} {path}: {e}; pass a JSON object of TrainConfig fields, e.g. "
+              '{"model": {"t_obs": 40}}', file=sys.stderr)
+        raise SystemExit(2)
+    return fields
 
 
 def _plot(curves: dict, path: Path) -> None:

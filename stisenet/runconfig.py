@@ -208,6 +208,8 @@ class TrainConfig:
                 _fail("technique_clusters", "is not a mapping of trial id to cluster id",
                       "use {trial_id: integer >= 0, ...}")
             self.technique_clusters = dict(clusters)
+        if isinstance(self.freeze, str):
+            _fail("freeze", f"is the string {self.freeze!r}", f'use a list of module names, e.g. ["{self.freeze}"]')
         self.freeze = tuple(self.freeze)
         if self.head_map is not None:
             if self.init_from is None:

@@ -100,6 +100,42 @@ def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, 
     assert not out.exists()
 
 
+@pytest.mark.parametrize("text, models, message", [
+    ('{"freeze": ["extractors.kin"]}', "scratch,co-trained", "no model of --models starts from the pretrained"),
+    ("[1, 2]", "scratch,sim-pretrained", "not a JSON object of TrainConfig fields"),
+    ('{"kin_dropout": 2}', "scratch,sim-pretrained", "kin_dropout"),
+    ('{"freeze": "extractors.kin"}', "scratch,sim-pretrained", 'use a list of module names, e.g. ["extractors.kin"]'),
+    (None, "scratch,sim-pretrained", "No such file")])
+def test_the_sim2real_experiment_refuses_a_bad_finetune_config(tmp_path, text, models, message):
+    config, out = tmp_path / "ft.json", tmp_path / "out"
+    if text is not None:
+        config.write_text(text)
+    proc = subprocess.run([sys.executable, "experiments/sim2real_jigsaws.py", "--jigsaws", str(tmp_path),
+                           "--out", str(out), "--models", models, "--finetune-config", str(config)],
+                          cwd=Path(__file__).parents[1], capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("error: --finetune-config") and message in proc.stderr
+    assert not out.exists()
+
+
+def test_a_sim2real_folder_of_plain_fine_tuning_refuses_a_finetune_config(tmp_path):
+    """A folder made before --finetune-config (no "finetune" in setup.json) holds runs fine-tuned without it."""
+    (tmp_path / "kinematics").mkdir()  # passes the JIGSAWS folder check; the setup check comes before any data
+    out = tmp_path / "out"
+    (out / "sim-pretrained").mkdir(parents=True)
+    setup = {"recipe": {"kin_center": "causal", "kin_noise": 0.2, "kin_scale": 0.2, "kin_offset": 0.2, "model": {}},
+             "steps": 600, "pretrain_steps": 3000, "sim": None}
+    (out / "setup.json").write_text(json.dumps(setup))
+    config = tmp_path / "ft.json"
+    config.write_text('{"freeze": ["extractors.kin"]}')
+    proc = subprocess.run([sys.executable, "experiments/sim2real_jigsaws.py", "--jigsaws", str(tmp_path),
+                           "--out", str(out), "--finetune-config", str(config)],
+                          cwd=Path(__file__).parents[1], capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert 'holds runs of another setup (its finetune: {"finetune": {}})' in proc.stderr
+    assert json.loads((out / "setup.json").read_text()) == setup  # left as it was
+
+
 def test_the_sim2real_results_table_is_the_rendering_of_its_numbers(monkeypatch):
     """The committed co-training table is what the script writes from the committed results.json, and its
     gain rows are the right pairs: each model against scratch, then the co-trained ones against their controls."""
