@@ -339,8 +339,10 @@ def main() -> None:
         print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)
         raise SystemExit(2)
     args.cotrain_steps = round(args.steps / args.real_share)  # co-trained's and scratch-long's: as many real windows
+    out_dir = Path(args.out)
     args.config_fields = _fields(args, "config", lambda fields: _recipe(args, fields))  # --config's fields, read once
-    args.finetune_fields = _fields(args, "finetune_config", lambda fields: _merge(_recipe(args), fields))
+    args.finetune_fields = _fields(args, "finetune_config",  # checked as a fine-tuning run's (init_from set)
+                                   lambda fields: {**_merge(_recipe(args), fields), "init_from": str(out_dir)})
     if args.finetune_fields is not None and not set(PRETRAINED) & set(args.models):
         print(f"error: --finetune-config {args.finetune_config}: no model of --models starts from the pretrained "
               f"weights; add one of {', '.join(PRETRAINED)} or leave it out", file=sys.stderr)

@@ -37,6 +37,8 @@ def add_finetune(sub) -> None:
     p.add_argument("--head", choices=["map", "reinit", "keep"], default="map",
                    help="read-out initialisation when the state vocabularies differ (default map)")
     p.add_argument("--freeze", metavar="LIST", help="comma-separated P1 modules to keep fixed, e.g. extractors.kin")
+    p.add_argument("--reinit", metavar="LIST",
+                   help="comma-separated P1 modules to start afresh instead of from the pretrained weights, e.g. extractors.kin")
     p.set_defaults(func=run_finetune)
 
 
@@ -75,7 +77,8 @@ def run_finetune(args) -> int:
     config = {"kin_frame": run_cfg["train"].get("kin_frame", "recorded"), **config,
               "model": {**model, **config.get("model", {})}, "init_from": str(pre.resolve()),
               "head_map": mapping,
-              "freeze": [m.strip() for m in (args.freeze or "").split(",") if m.strip()]}
+              "freeze": [m.strip() for m in (args.freeze or "").split(",") if m.strip()],
+              "reinit": [m.strip() for m in (args.reinit or "").split(",") if m.strip()]}
     if args.causal is None:
         args.causal = model["causal"]
     return run_train(args, config=config)

@@ -555,6 +555,7 @@ def _train_config(file_cfg: dict, overrides: dict, model: StiseNetConfig,
         config = TrainConfig.from_dict(train_dict)
     except (ValueError, TypeError) as e:
         raise PlanError(f"train config: {_first_line(e)}") from None
+    _check_module_names(config)
     if config.unet_init is not None and overrides["unet_init"] is None:  # from the config
         path = Path(config.unet_init)
         if not path.is_file():
@@ -563,6 +564,18 @@ def _train_config(file_cfg: dict, overrides: dict, model: StiseNetConfig,
         _check_unet_shapes(info, model)
         return config, info
     return config, None
+
+
+def _check_module_names(config) -> None:
+    """Raise :class:`PlanError` where ``freeze`` or ``reinit`` names a module the model's P1 side lacks
+    (before anything is written; :func:`stisenet.train.check_module_names` on the config's model)."""
+    if config.freeze or config.reinit:
+        from stisenet.train import build_model, check_module_names
+
+        try:
+            check_module_names(build_model(config.model), config)
+        except ValueError as e:
+            raise PlanError(str(e)) from None
 
 
 def _read_unet(path: Path, model_cfg: dict) -> dict:

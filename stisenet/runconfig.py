@@ -121,6 +121,10 @@ class TrainConfig:
     freeze : list of str
         P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
         ``net`` ...; see ``p1_modules``).
+    reinit : list of str
+        With ``init_from``, P1 modules (names as for ``freeze``) left at their fresh random
+        initialisation instead of the pretrained weights: which part of a pretrained model carries
+        what transfers.
     unet_init : str, optional
         Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
         ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
@@ -152,6 +156,7 @@ class TrainConfig:
     init_from: str | None = None
     head_map: dict[str, list[int]] | None = None
     freeze: tuple[str, ...] = ()
+    reinit: tuple[str, ...] = ()
 
     def __post_init__(self):
         if isinstance(self.model, Mapping):
@@ -208,9 +213,13 @@ class TrainConfig:
                 _fail("technique_clusters", "is not a mapping of trial id to cluster id",
                       "use {trial_id: integer >= 0, ...}")
             self.technique_clusters = dict(clusters)
-        if isinstance(self.freeze, str):
-            _fail("freeze", f"is the string {self.freeze!r}", f'use a list of module names, e.g. ["{self.freeze}"]')
-        self.freeze = tuple(self.freeze)
+        for name in ("freeze", "reinit"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                _fail(name, f"is the string {value!r}", f'use a list of module names, e.g. ["{value}"]')
+            setattr(self, name, tuple(value))
+        if self.reinit and self.init_from is None:
+            _fail("reinit", "is set without init_from", "give the pretrained run in init_from, or drop reinit")
         if self.head_map is not None:
             if self.init_from is None:
                 _fail("head_map", "is set without init_from", "give the pretrained run in init_from")

@@ -123,7 +123,7 @@ from stisenet.windows import WindowDataset, compute_visual_features, pad_windows
 
 __all__ = ["BEST_CHECKPOINT", "CHECKPOINT_DIR", "CONFIG_FILE", "LAST_CHECKPOINT", "LOG_FILE", "OPERATIONAL_FIELDS",
            "VAL_LOG_FILE", "TrainConfig", "VisualFeatureStiseNet", "build_model", "load_checkpoint", "run_summary",
-           "augment_kinematics", "blank_windows", "train"]
+           "augment_kinematics", "blank_windows", "check_module_names", "train"]
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
@@ -203,12 +203,26 @@ def _readout(model: nn.Module) -> nn.Linear:
     return model.net.head if hasattr(model, "net") else model.M.head
 
 
+def check_module_names(model: nn.Module, cfg: TrainConfig) -> dict[str, nn.Module]:
+    """``model``'s P1 modules by name; ValueError where ``cfg.freeze`` or ``cfg.reinit`` names another."""
+    modules = model.p1_modules()
+    for field in ("freeze", "reinit"):
+        unknown = [m for m in getattr(cfg, field) if m not in modules]
+        if unknown:
+            raise ValueError(f"{field}: no P1 module {unknown}; modules are {sorted(modules)}")
+    return modules
+
+
 def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
-    """Fine-tuning: load a pretrained run's weights, map or reset the read-out, freeze modules."""
+    """Fine-tuning: load a pretrained run's weights (but those of the ``reinit`` modules), map or reset
+    the read-out, freeze modules."""
     path = Path(cfg.init_from) / CHECKPOINT_DIR / LAST_CHECKPOINT
     if not path.is_file():
         raise ValueError(f"init_from {cfg.init_from}: no checkpoint at {path}; train the pretrained run first")
+    modules = check_module_names(model, cfg)
     source = load_checkpoint(path)["model"]
+    fresh = {f"{m}.{n}" for m in cfg.reinit for n in modules[m].state_dict()}  # keys left as initialised
+    source = {k: v for k, v in source.items() if k not in fresh}
     own = model.state_dict()
     head = _readout(model)
     head_names = {n for n, p in model.named_parameters() if any(p is q for q in head.parameters())}
@@ -217,7 +231,7 @@ def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
         if mismatched:
             raise ValueError(f"init_from {cfg.init_from}: shapes differ for {mismatched[:3]} (other classes?); "
                              "give head_map (an empty one re-initialises the read-out)")
-    missing = [k for k in own if k not in source and k not in head_names]
+    missing = [k for k in own if k not in source and k not in head_names and k not in fresh]
     if missing:
         raise ValueError(f"init_from {cfg.init_from}: the pretrained model lacks {missing[:3]}; "
                          "pretrain with the same variant and modalities")
@@ -233,10 +247,6 @@ def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
                 if sources:
                     head.weight[int(target)] = w_src[sources].mean(0)
                     head.bias[int(target)] = b_src[sources].mean()
-    modules = model.p1_modules()
-    unknown = [m for m in cfg.freeze if m not in modules]
-    if unknown:
-        raise ValueError(f"freeze: no P1 module {unknown}; modules are {sorted(modules)}")
     for name in cfg.freeze:
         modules[name].requires_grad_(False)
 

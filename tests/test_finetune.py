@@ -17,6 +17,7 @@ from stisebench.cli import main
 from stisenet import transfer
 from stisenet.transfer import cotraining_mix, head_map, to_vocabulary
 from stisenet.data import open_dataset
+from stisenet.runconfig import TrainConfig
 from stisenet.train import load_checkpoint
 
 
@@ -105,6 +106,7 @@ def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, 
     ("[1, 2]", "scratch,sim-pretrained", "not a JSON object of TrainConfig fields"),
     ('{"kin_dropout": 2}', "scratch,sim-pretrained", "kin_dropout"),
     ('{"freeze": "extractors.kin"}', "scratch,sim-pretrained", 'use a list of module names, e.g. ["extractors.kin"]'),
+    ('{"reinit": "M"}', "scratch,sim-pretrained", 'TrainConfig.reinit is the string'),
     (None, "scratch,sim-pretrained", "No such file")])
 def test_the_sim2real_experiment_refuses_a_bad_finetune_config(tmp_path, text, models, message):
     config, out = tmp_path / "ft.json", tmp_path / "out"
@@ -172,6 +174,25 @@ def test_same_vocabulary_keeps_the_head_and_freezing_holds(pretrained, tmp_path)
     assert any(not torch.equal(a[k], c[k]) for k in a if k.startswith("M."))  # the rest trains
 
 
+def test_reinit_modules_start_as_a_fresh_run_and_the_rest_as_pretrained(pretrained, tmp_path, capsys):
+    data, pre = pretrained
+    out, fresh = tmp_path / "ft", tmp_path / "fresh"
+    assert main(["finetune", "--pretrained", str(pre), "--data", str(data), "--reinit", "extractors.kin",
+                 "--max-steps", "0", "--out", str(out), "--no-progress"]) == 0
+    assert main(["finetune", "--pretrained", str(pre), "--data", str(data), "--reinit", "extractors.kin,M",
+                 "--max-steps", "0", "--out", str(fresh), "--no-progress"]) == 0
+    a, b, c = weights(pre), weights(out), weights(fresh)  # c: every P1 module afresh, a scratch start
+    kin = [k for k in a if k.startswith("extractors.kin")]
+    assert kin and all(torch.equal(b[k], c[k]) and not torch.equal(a[k], b[k]) for k in kin)
+    assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("M."))  # the rest: the pretrained weights
+    assert main(["finetune", "--pretrained", str(pre), "--data", str(data), "--reinit", "extractor",
+                 "--max-steps", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "reinit: no P1 module ['extractor']; modules are ['M', 'extractors.kin']" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+    with pytest.raises(ValueError, match="TrainConfig.reinit is set without init_from"):
+        TrainConfig(reinit=["M"])
+
+
 def test_bad_finetune_calls(pretrained, tmp_path, capsys):
     data, pre = pretrained
     assert main(["finetune", "--pretrained", str(tmp_path), "--data", str(data), "--out", str(tmp_path / "x")]) == 2
@@ -181,7 +202,7 @@ def test_bad_finetune_calls(pretrained, tmp_path, capsys):
     assert main(["finetune", "--pretrained", str(pre), "--data", str(data), "--freeze", "nothing",
                  "--max-steps", "1", "--out", str(tmp_path / "z"), "--no-progress"]) == 2
     assert "freeze" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    assert not any((tmp_path / d).exists() for d in "xyz")
 
 
 def test_sim_pretrained_to_jigsaws_maps_the_read_out(pretrained, tmp_path, jigsaws_suturing):
