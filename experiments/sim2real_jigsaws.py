@@ -81,7 +81,7 @@ from stisenet.config import StiseNetConfig
 from stisenet.data import open_dataset
 from stisenet.run import load_run
 from stisenet.runconfig import TrainConfig
-from stisenet.train import train
+from stisenet.train import build_model, check_module_names, train
 from stisenet.windows import KIN_FRAMES, POSE_ONLY_IMAGE
 
 #: The simulated kinematics pretrained on: experiments/kinematics_gap.py's spec (sensor noise and the
@@ -429,7 +429,9 @@ def _fields(args, name: str, recipe) -> dict | None:
         fields = json.loads(Path(path).read_text())
         if not isinstance(fields, dict) or not isinstance(fields.get("model", {}), dict):
             raise ValueError("not a JSON object of TrainConfig fields")
-        _config(0, recipe(fields))
+        config = _config(0, recipe(fields))
+        if config.freeze or config.reinit:  # the module names, as stise train checks them before any output
+            check_module_names(build_model(config.model), config)
     except (OSError, ValueError, TypeError) as e:
         print(f"error: {flag} {path}: {e}; pass a JSON object of TrainConfig fields, e.g. "
               '{"model": {"t_obs": 40}}', file=sys.stderr)

@@ -119,12 +119,14 @@ class TrainConfig:
         whose weight rows are averaged; target classes not listed keep a fresh initialisation.
         An empty dict re-initialises the whole read-out; None keeps it (same classes only).
     freeze : list of str
-        P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
+        With ``init_from``, P1 modules kept at their initialisation, by name (``extractors.kin``, ``E``, ``M``,
         ``net`` ...; see ``p1_modules``).
     reinit : list of str
-        With ``init_from``, P1 modules (names as for ``freeze``) left at their fresh random
-        initialisation instead of the pretrained weights: which part of a pretrained model carries
-        what transfers.
+        With ``init_from``, P1 modules (names as for ``freeze``) left as a run without
+        ``init_from`` starts them (a random initialisation, or the U-Net's encoder for the visual
+        trunk under ``unet_init``) instead of the pretrained weights: which part of a pretrained
+        model carries what transfers. A module in both lists stays at that start, fixed; a
+        reinitialised ``M`` keeps its fresh read-out (``head_map`` does not apply).
     unet_init : str, optional
         Path of a trained segmentation UNet's state_dict (``torch.save(unet.state_dict())``, a
         ``UNet(3, 3, model.vis_width, model.vis_depth)``) to initialise the visual trunk from.
@@ -218,8 +220,9 @@ class TrainConfig:
             if isinstance(value, str):
                 _fail(name, f"is the string {value!r}", f'use a list of module names, e.g. ["{value}"]')
             setattr(self, name, tuple(value))
-        if self.reinit and self.init_from is None:
-            _fail("reinit", "is set without init_from", "give the pretrained run in init_from, or drop reinit")
+        for name in ("freeze", "reinit"):
+            if getattr(self, name) and self.init_from is None:
+                _fail(name, "is set without init_from", f"give the pretrained run in init_from, or drop {name}")
         if self.head_map is not None:
             if self.init_from is None:
                 _fail("head_map", "is set without init_from", "give the pretrained run in init_from")

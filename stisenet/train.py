@@ -238,7 +238,7 @@ def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
     keep = {k: v for k, v in source.items() if k in own and v.shape == own[k].shape
             and (cfg.head_map is None or k not in head_names)}
     model.load_state_dict(keep, strict=False)
-    if cfg.head_map:
+    if cfg.head_map and not head_names & fresh:  # a reinitialised M keeps its fresh read-out
         (w_name,) = [n for n in head_names if n.endswith("weight")]
         (b_name,) = [n for n in head_names if n.endswith("bias")]
         w_src, b_src = source[w_name], source[b_name]

@@ -107,6 +107,7 @@ def test_the_sim2real_experiment_refuses_bad_models_and_shares(tmp_path, flags, 
     ('{"kin_dropout": 2}', "scratch,sim-pretrained", "kin_dropout"),
     ('{"freeze": "extractors.kin"}', "scratch,sim-pretrained", 'use a list of module names, e.g. ["extractors.kin"]'),
     ('{"reinit": "M"}', "scratch,sim-pretrained", 'TrainConfig.reinit is the string'),
+    ('{"freeze": ["extractor"]}', "scratch,sim-pretrained", "freeze: no P1 module ['extractor']; modules are"),
     (None, "scratch,sim-pretrained", "No such file")])
 def test_the_sim2real_experiment_refuses_a_bad_finetune_config(tmp_path, text, models, message):
     config, out = tmp_path / "ft.json", tmp_path / "out"
@@ -189,8 +190,25 @@ def test_reinit_modules_start_as_a_fresh_run_and_the_rest_as_pretrained(pretrain
                  "--max-steps", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
     assert "reinit: no P1 module ['extractor']; modules are ['M', 'extractors.kin']" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()  # refused before anything is written
-    with pytest.raises(ValueError, match="TrainConfig.reinit is set without init_from"):
-        TrainConfig(reinit=["M"])
+    for name in ("reinit", "freeze"):
+        with pytest.raises(ValueError, match=f"TrainConfig.{name} is set without init_from"):
+            TrainConfig(**{name: ["M"]})
+
+
+def test_a_reinitialised_estimator_keeps_its_fresh_read_out_under_a_head_map(pretrained, tmp_path):
+    from stisenet.train import train
+
+    data, pre = pretrained
+    trials = list(open_dataset(data, split="train"))
+    base = json.loads((pre / "config.json").read_text())["train"]
+    mapped = {"0": [0, 1], "1": [2]}  # a non-empty map: rows averaged from the source head, unless M is fresh
+    for name, reinit in (("fresh", ["extractors.kin", "M"]), ("mapped", ["extractors.kin"])):
+        config = TrainConfig.from_dict({**base, "init_from": str(pre), "head_map": mapped, "reinit": reinit})
+        train(config, trials, None, tmp_path / name, max_steps=0, progress=False)
+    a, fresh, kept = weights(pre), weights(tmp_path / "fresh"), weights(tmp_path / "mapped")
+    assert torch.allclose(kept["M.head.weight"][0], a["M.head.weight"][[0, 1]].mean(0))
+    assert not torch.allclose(fresh["M.head.weight"][0], a["M.head.weight"][[0, 1]].mean(0))
+    assert torch.equal(fresh["M.head.weight"][2:], kept["M.head.weight"][2:])  # unmapped rows: the same fresh start
 
 
 def test_bad_finetune_calls(pretrained, tmp_path, capsys):
