@@ -95,8 +95,9 @@ def main() -> None:
     start = time.perf_counter()
     first, second = (out / c[0] for c in CALLS)
     sweep = first / "test"
-    nominal = list(open_dataset(sweep / "nominal"))
-    blank_data = {name: list(open_dataset(sweep / d)) for name, (d, _, _) in BLANKS.items() if (sweep / d).is_dir()}
+    datasets = {d: list(open_dataset(sweep / d)) for d in {d for d, _, _ in BLANKS.values()} if (sweep / d).is_dir()}
+    nominal = datasets["nominal"]
+    blank_data = {name: datasets[d] for name, (d, _, _) in BLANKS.items() if d in datasets}  # each read once
     per_seed, blank = [], {row: {name: [] for name in blank_data} for row in ("na", DROPOUT_ROW)}
     for seed in seeds:
         runs = _runs(first, seed, CALLS[0][2]) | {DROPOUT_ROW: _runs(second, seed, "na")["na"]}

@@ -81,7 +81,7 @@ from stisenet.config import StiseNetConfig
 from stisenet.data import open_dataset
 from stisenet.run import load_run
 from stisenet.runconfig import TrainConfig
-from stisenet.train import build_model, check_module_names, train
+from stisenet.train import check_module_names, train
 from stisenet.windows import KIN_FRAMES, POSE_ONLY_IMAGE
 
 #: The simulated kinematics pretrained on: experiments/kinematics_gap.py's spec (sensor noise and the
@@ -339,10 +339,9 @@ def main() -> None:
         print(f"error: --real-share {args.real_share}: pass a share in (0, 1), e.g. 0.5", file=sys.stderr)
         raise SystemExit(2)
     args.cotrain_steps = round(args.steps / args.real_share)  # co-trained's and scratch-long's: as many real windows
-    out_dir = Path(args.out)
     args.config_fields = _fields(args, "config", lambda fields: _recipe(args, fields))  # --config's fields, read once
     args.finetune_fields = _fields(args, "finetune_config",  # checked as a fine-tuning run's (init_from set)
-                                   lambda fields: {**_merge(_recipe(args), fields), "init_from": str(out_dir)})
+                                   lambda fields: {**_merge(_recipe(args), fields), "init_from": "the pretrained run"})
     if args.finetune_fields is not None and not set(PRETRAINED) & set(args.models):
         print(f"error: --finetune-config {args.finetune_config}: no model of --models starts from the pretrained "
               f"weights; add one of {', '.join(PRETRAINED)} or leave it out", file=sys.stderr)
@@ -429,9 +428,7 @@ def _fields(args, name: str, recipe) -> dict | None:
         fields = json.loads(Path(path).read_text())
         if not isinstance(fields, dict) or not isinstance(fields.get("model", {}), dict):
             raise ValueError("not a JSON object of TrainConfig fields")
-        config = _config(0, recipe(fields))
-        if config.freeze or config.reinit:  # the module names, as stise train checks them before any output
-            check_module_names(build_model(config.model), config)
+        check_module_names(_config(0, recipe(fields)))  # the freeze/reinit names, as stise train checks them
     except (OSError, ValueError, TypeError) as e:
         print(f"error: {flag} {path}: {e}; pass a JSON object of TrainConfig fields, e.g. "
               '{"model": {"t_obs": 40}}', file=sys.stderr)

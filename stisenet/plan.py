@@ -569,13 +569,12 @@ def _train_config(file_cfg: dict, overrides: dict, model: StiseNetConfig,
 def _check_module_names(config) -> None:
     """Raise :class:`PlanError` where ``freeze`` or ``reinit`` names a module the model's P1 side lacks
     (before anything is written; :func:`stisenet.train.check_module_names` on the config's model)."""
-    if config.freeze or config.reinit:
-        from stisenet.train import build_model, check_module_names
+    from stisenet.train import check_module_names
 
-        try:
-            check_module_names(build_model(config.model), config)
-        except ValueError as e:
-            raise PlanError(str(e)) from None
+    try:
+        check_module_names(config)
+    except ValueError as e:
+        raise PlanError(str(e)) from None
 
 
 def _read_unet(path: Path, model_cfg: dict) -> dict:

@@ -220,8 +220,7 @@ class TrainConfig:
             if isinstance(value, str):
                 _fail(name, f"is the string {value!r}", f'use a list of module names, e.g. ["{value}"]')
             setattr(self, name, tuple(value))
-        for name in ("freeze", "reinit"):
-            if getattr(self, name) and self.init_from is None:
+            if value and self.init_from is None:
                 _fail(name, "is set without init_from", f"give the pretrained run in init_from, or drop {name}")
         if self.head_map is not None:
             if self.init_from is None:

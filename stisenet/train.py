@@ -203,8 +203,16 @@ def _readout(model: nn.Module) -> nn.Linear:
     return model.net.head if hasattr(model, "net") else model.M.head
 
 
-def check_module_names(model: nn.Module, cfg: TrainConfig) -> dict[str, nn.Module]:
-    """``model``'s P1 modules by name; ValueError where ``cfg.freeze`` or ``cfg.reinit`` names another."""
+def check_module_names(cfg: TrainConfig, model: nn.Module | None = None) -> dict[str, nn.Module]:
+    """``model``'s P1 modules by name; ValueError where ``cfg.freeze`` or ``cfg.reinit`` names another.
+
+    Without ``model``, the names are checked on ``build_model(cfg.model)`` (they depend on the variant
+    and the inputs only), and only where ``freeze`` or ``reinit`` is set: before any run is made.
+    """
+    if model is None:
+        if not (cfg.freeze or cfg.reinit):
+            return {}
+        model = build_model(cfg.model)
     modules = model.p1_modules()
     for field in ("freeze", "reinit"):
         unknown = [m for m in getattr(cfg, field) if m not in modules]
@@ -219,7 +227,7 @@ def _init_from_run(model: nn.Module, cfg: TrainConfig) -> None:
     path = Path(cfg.init_from) / CHECKPOINT_DIR / LAST_CHECKPOINT
     if not path.is_file():
         raise ValueError(f"init_from {cfg.init_from}: no checkpoint at {path}; train the pretrained run first")
-    modules = check_module_names(model, cfg)
+    modules = check_module_names(cfg, model)
     source = load_checkpoint(path)["model"]
     fresh = {f"{m}.{n}" for m in cfg.reinit for n in modules[m].state_dict()}  # keys left as initialised
     source = {k: v for k, v in source.items() if k not in fresh}
