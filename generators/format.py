@@ -35,8 +35,10 @@ FORMAT_VERSION = 1
 #: 0.5.0: kinematic style (motion speed, reach, offset, tremor, grip habits; the surgeon.variation
 #: factor) and gripper angles that go negative when the closed jaws squeeze. 0.6.0: stronger
 #: severity levels for 14 factors (the sweeps' levels 1..5 move further from nominal, so that
-#: severity 5 costs a model that reads what the factor changes; random ranges are unchanged).
-GENERATOR_VERSION = "0.6.0"
+#: severity 5 costs a model that reads what the factor changes; random ranges are unchanged). 0.7.0: stronger
+#: levels for camera.motion, image.glare, image.blur, image.motion_blur and kinematics.bias (the five
+#: factors whose severity 5 fell short of the 10-point bar while their levels could still grow).
+GENERATOR_VERSION = "0.7.0"
 
 #: Arrays of an episode's data.zarr: dtype, shape (T frames, H x W image), unit, meaning.
 SCHEMA: dict[str, dict[str, str]] = {

@@ -15,21 +15,21 @@ light.color_temperature  parametric  K             6500     5600 4800 4100 3500 
 light.count              parametric  lights        0        1 2 2 3 4                      int U{0..4}
 camera.pose              parametric  mm, deg       0, 0     2,2 4,4 6,6 9,9 12,12          (U(0, 4), U(0, 4))
 camera.fov               parametric  deg           0        6 12 20 30 40                  U(-10, 20)
-camera.motion            dynamic     mm, deg       0, 0     .5,.5 1,1 2,2 3,3 4,4          (U(0, 1), U(0, 1))
+camera.motion            dynamic     mm, deg       0, 0     1,1 2,2 4,4 7,7 10,10          (U(0, 1), U(0, 1))
 tissue.color             parametric  deg, 1, 1     0, 0, 0  k*(8,.08,-.08), k=1..5         (U(-12, 12), U(-.15, .15) x2)
 tissue.texture           structural  x             1        1.5 2 2.5 3 4                  U(0.5, 2.5)
 tissue.fat               structural  patches       0        2 4 6 9 12                     int U{0..4}
 tissue.blood             structural  1             0        0.35 0.5 0.65 0.8 1            U(0, 0.6)
 instrument.appearance    parametric  1             0        0.2 0.4 0.6 0.8 1              U(0, 1)
 image.haze               image       1             0        0.1 0.2 0.35 0.5 0.65          U(0, 0.3)
-image.glare              image       1             0        0.4 0.8 1.2 1.6 2              U(0, 0.5)
+image.glare              image       1             0        0.5 1 2 3 5                    U(0, 0.5)
 image.vignette           image       1             0        0.2 0.4 0.6 0.8 0.95           U(0, 0.4)
-image.blur               image       px @ 256      0        1 2 4 8 12                     U(0, 1.5)
-image.motion_blur        image       px @ 256      0        4 8 16 24 36                   U(0, 4)
+image.blur               image       px @ 256      0        2 4 8 16 24                    U(0, 1.5)
+image.motion_blur        image       px @ 256      0        8 16 32 56 80                  U(0, 4)
 image.noise              image       8-bit levels  0        6 12 24 40 64                  U(0, 6)
 image.jpeg               image       quality       100      50 30 18 10 5                  int U{40..100}
 kinematics.noise         kinematic   mm            0        0.25 0.5 1 2 4                 U(0, 0.5)
-kinematics.bias          kinematic   mm            0        1 2 4 8 16                     U(0, 3)
+kinematics.bias          kinematic   mm            0        1.5 3 6 12 24                  U(0, 3)
 surgeon.variation        style       1             0        0.2 0.4 0.6 0.8 1              U(0, 1)
 =======================  ==========  ============  =======  =============================  ============================
 
@@ -615,8 +615,8 @@ def _registry() -> dict[str, Factor]:
         Factor("camera.fov", "parametric", 0.0, (6.0, 12.0, 20.0, 30.0, 40.0), Uniform(-10.0, 20.0),
                ((-40.0, 60.0),), "deg", "change of the vertical field of view", apply=_camera_fov),
         Factor("camera.motion", "dynamic", (0.0, 0.0),
-               ((0.5, 0.5), (1.0, 1.0), (2.0, 2.0), (3.0, 3.0), (4.0, 4.0)),
-               vec((Uniform(0.0, 1.0), Uniform(0.0, 1.0))), ((0.0, 10.0), (0.0, 10.0)), "mm, deg",
+               ((1.0, 1.0), (2.0, 2.0), (4.0, 4.0), (7.0, 7.0), (10.0, 10.0)),
+               vec((Uniform(0.0, 1.0), Uniform(0.0, 1.0))), ((0.0, 20.0), (0.0, 20.0)), "mm, deg",
                "per-axis peak of smooth camera shake and drift relative to the scope (translation, rotation)",
                components=("translation", "rotation"), on_frame=_camera_motion),
         Factor("tissue.color", "parametric", (0.0, 0.0, 0.0),
@@ -638,13 +638,13 @@ def _registry() -> dict[str, Factor]:
         # Image corruptions run in this order: scene medium, optics, sensor, encoding.
         Factor("image.haze", "image", 0.0, (0.1, 0.2, 0.35, 0.5, 0.65), Uniform(0.0, 0.3), (fl,), "1",
                "surgical smoke: mean opacity of a smooth grey-white layer", corrupt=corruptions.haze),
-        Factor("image.glare", "image", 0.0, (0.4, 0.8, 1.2, 1.6, 2.0), Uniform(0.0, 0.5), ((0.0, 2.0),), "1",
+        Factor("image.glare", "image", 0.0, (0.5, 1.0, 2.0, 3.0, 5.0), Uniform(0.0, 0.5), ((0.0, 6.0),), "1",
                "specular glare: peak of additive white spots on bright pixels (x 255)", corrupt=corruptions.glare),
         Factor("image.vignette", "image", 0.0, (0.2, 0.4, 0.6, 0.8, 0.95), Uniform(0.0, 0.4), (fl,), "1",
                "radial darkening at the image corners", corrupt=corruptions.vignette),
-        Factor("image.blur", "image", 0.0, (1.0, 2.0, 4.0, 8.0, 12.0), Uniform(0.0, 1.5), ((0.0, 20.0),), "px @ 256",
+        Factor("image.blur", "image", 0.0, (2.0, 4.0, 8.0, 16.0, 24.0), Uniform(0.0, 1.5), ((0.0, 40.0),), "px @ 256",
                "defocus: Gaussian blur sigma", corrupt=corruptions.gaussian_blur),
-        Factor("image.motion_blur", "image", 0.0, (4.0, 8.0, 16.0, 24.0, 36.0), Uniform(0.0, 4.0), ((0.0, 40.0),),
+        Factor("image.motion_blur", "image", 0.0, (8.0, 16.0, 32.0, 56.0, 80.0), Uniform(0.0, 4.0), ((0.0, 128.0),),
                "px @ 256", "linear motion blur length; direction per frame", corrupt=corruptions.motion_blur),
         Factor("image.noise", "image", 0.0, (6.0, 12.0, 24.0, 40.0, 64.0), Uniform(0.0, 6.0), ((0.0, 128.0),),
                "8-bit levels", "sensor noise std at white (read noise + shot noise)", corrupt=corruptions.sensor_noise),
@@ -653,7 +653,7 @@ def _registry() -> dict[str, Factor]:
         Factor("kinematics.noise", "kinematic", 0.0, (0.25, 0.5, 1.0, 2.0, 4.0), Uniform(0.0, 0.5), ((0.0, 20.0),),
                "mm", "white PSM sensor noise: position std (rotation, velocities scaled)",
                corrupt=corruptions.kinematics_noise),
-        Factor("kinematics.bias", "kinematic", 0.0, (1.0, 2.0, 4.0, 8.0, 16.0), Uniform(0.0, 3.0), ((0.0, 50.0),),
+        Factor("kinematics.bias", "kinematic", 0.0, (1.5, 3.0, 6.0, 12.0, 24.0), Uniform(0.0, 3.0), ((0.0, 50.0),),
                "mm", "constant PSM calibration offset: position magnitude (rotation scaled)",
                corrupt=corruptions.kinematics_bias),
         Factor("surgeon.variation", "style", 0.0, (0.2, 0.4, 0.6, 0.8, 1.0), Uniform(0.0, 1.0), ((0.0, 2.0),), "1",

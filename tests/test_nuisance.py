@@ -117,7 +117,7 @@ def test_resolve_entries_and_flatten():
     v = nz.resolve({"light.intensity": 0.5, "camera.pose": [2, 1.5, 7], "light.direction": 12,
                     "image.jpeg": 40.0, "tissue.color": (1.0, 0.1, -0.1), "kinematics.bias": {"severity": 5}}, 0)
     assert v["light.intensity"] == 0.5 and v["image.jpeg"] == 40 and isinstance(v["image.jpeg"], int)
-    assert v["camera.pose"] == [2.0, 1.5, 7] and v["kinematics.bias"] == 16.0
+    assert v["camera.pose"] == [2.0, 1.5, 7] and v["kinematics.bias"] == 24.0
     assert v["light.direction"][0] == 12.0 and isinstance(v["light.direction"][1], int)
     flat = nz.flatten(v)
     assert flat["camera.pose.translation"] == 2.0 and flat["camera.pose.variant"] == 7
@@ -135,7 +135,7 @@ def test_resolve_entries_and_flatten():
     ({"image.blur": {"severity": True}}, r"'image.blur': severity must be an integer"),
     ({"image.blur": {"level": 2}}, r"'image.blur': a mapping entry is \{'severity': 1..5\}"),
     ({"image.blur": "blurry"}, r"'image.blur': unknown entry 'blurry'; use 'default', 'random'"),
-    ({"image.blur": -1.0}, r"'image.blur': -1.0 is outside its valid range \[0, 20\] px @ 256"),
+    ({"image.blur": -1.0}, r"'image.blur': -1.0 is outside its valid range \[0, 40\] px @ 256"),
     ({"image.blur": [1.0]}, r"'image.blur': expects a number"),
     ({"image.blur": None}, r"'image.blur': expects a number"),
     ({"image.jpeg": 55.5}, r"'image.jpeg': expects an integer"),
