@@ -6,8 +6,12 @@ instrument factors, the kinematics-only NA (``na:kin``) for the kinematic and st
 are causal, trained on nominal data (every factor off) for ``--max-steps`` updates (default 2400:
 the vision-only NA reaches 68 % there, against 31 % at the 300 of experiments/shift.py,
 experiments/results/vision.md), 3 seeds, and scored on the held-out surgeon_e's episodes (one per
-technique) at the nominal level and at severities 1, 3, 5 of every factor. A factor bites when
+technique) at the nominal level and at severities 1 to 5 of every factor. A factor bites when
 severity 5 costs its probe at least ``eval.shift.BITE`` (10) points.
+
+The data, the U-Net and the seed-0 probes are those of the ``stisebench-c`` suite's reference
+(:mod:`eval.suite`: the same preset, test sweep, training split, probes and budget), so a suite
+folder can link them (``test/``, ``nominal/``) instead of making them again.
 
     python experiments/sensitivity.py --out runs/sensitivity
 
@@ -30,7 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/sensitivity")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--severities", default="1,3,5")
+    ap.add_argument("--severities", default="1,2,3,4,5")
     ap.add_argument("--max-steps", type=int, default=2400)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--tables-only", action="store_true",
