@@ -40,7 +40,8 @@ from eval.seeds import machine
 from shift import _call, write_results  # experiments/shift.py: one stise-shift call, the tables and curves
 from vision import _blank_scores, _stat  # experiments/vision.py: scores with the video black; [mean, std]
 
-#: The image, light, camera and tissue factors that bite the vision-only probe (sensitivity.md).
+#: The image, light, camera and tissue factors that bit the vision-only probe at generator 0.6.0, when
+#: results/fused_vision.md was measured (sensitivity.md's history; 0.7.0's stronger levels add to them).
 FACTORS = ("image.haze", "light.intensity", "tissue.color", "light.direction", "camera.pose", "camera.fov",
            "image.noise", "image.vignette", "image.jpeg", "light.color_temperature")
 #: (call, TrainConfig fields, models trained); the second call reuses the first one's data.
