@@ -1,7 +1,7 @@
 """The benchmark suite StiseBench-C: build it, make its reference, and score the reference rows.
 
 1. ``stise suite build --name stisebench-c`` (``OUT/suite``), timed: the suite's data.
-2. ``stise suite reference`` (unless the version's reference is shipped): the probes, 3 seeds.
+2. ``stise suite reference`` (unless the version's reference is shipped): the probes, the suite's reference seeds.
 3. The README's reference rows: NA, NO, StiseNet (fused inputs, causal, the default recipe),
    the LSTM and TCN baselines, each trained on the suite's training split with the same budget
    (``--max-steps`` P1 updates), ``--seeds`` seeds, through ``stise shift`` in ``OUT/models``
