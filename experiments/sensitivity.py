@@ -10,8 +10,11 @@ technique) at the nominal level and at severities 1 to 5 of every factor. A fact
 severity 5 costs its probe at least ``eval.shift.BITE`` (10) points.
 
 The data, the U-Net and the seed-0 probes are those of the ``stisebench-c`` suite's reference
-(:mod:`eval.suite`: the same preset, test sweep, training split, probes and budget), so a suite
-folder can link them (``test/``, ``nominal/``) instead of making them again.
+(:mod:`eval.suite`: the same preset, test sweep, training split, probes and budget), so this run's
+``--out`` can itself become the suite folder: write into it the ``suite.json`` that ``stise suite
+build`` writes first (``eval.suite._manifest``, ``"complete": false``), then ``build`` finds every
+dataset made and ``reference`` reads seed 0's scores back. (Links to its folders do not do it: the
+runs' configs name the U-Net by its path, so runs reached through another folder differ.)
 
     python experiments/sensitivity.py --out runs/sensitivity
 
