@@ -38,7 +38,10 @@ All randomness comes from named streams of the trial seed (:mod:`generators.seed
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
+import hashlib
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -185,6 +188,16 @@ def _drive_geometry(cfg: SceneConfig, e: np.ndarray, x: np.ndarray, tilt: float)
     return c, np.stack([u, np.cross(n, u), n], axis=1)
 
 
+#: The throw plans made in this process, by :func:`_plan_key`, newest last (at most :data:`PLANS_KEPT`).
+_PLANS: OrderedDict[str, list[Throw]] = OrderedDict()
+PLANS_KEPT = 64
+#: The model arrays forward kinematics and the site Jacobians read (:func:`_plan_key` hashes them).
+_KINEMATIC_FIELDS = ("body_parentid", "body_rootid", "body_jntnum", "body_jntadr", "body_mocapid", "body_pos",
+                     "body_quat", "body_ipos", "body_iquat", "body_mass", "jnt_type", "jnt_qposadr",
+                     "jnt_dofadr", "jnt_bodyid", "jnt_pos", "jnt_axis", "jnt_range", "dof_bodyid",
+                     "dof_parentid", "site_bodyid", "site_pos", "site_quat")
+
+
 def plan_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
     """Order the stitches as the technique does and choose, per throw, a needle-plane tilt and grips
     that both instruments can execute within their joint limits.
@@ -192,6 +205,42 @@ def plan_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
     Candidates are tried in a fixed order (upright plane and the standard grips first); each is
     checked with IK along the drive, the extraction, the hand-off and the lay-down. Raises
     ``ValueError`` naming the throw when nothing fits (a scene whose ports cannot reach it).
+
+    The plan is a function of the scene's kinematics, its stitch points and needle, and the
+    technique (the search's IK solvers start from a fixed seed), so a plan made once in this process
+    is reused for every later scene that agrees on all of them (:func:`_plan_key`): the episodes of
+    a sweep's levels, or of one technique on a nominal scene, plan once. A search takes 0.5 s for
+    a horizontal seam and about 9 s for the vertical one, whose first candidates fail.
+    """
+    key = _plan_key(scene, technique)
+    if key not in _PLANS:
+        _PLANS[key] = _search_throws(scene, technique)
+        while len(_PLANS) > PLANS_KEPT:
+            _PLANS.popitem(last=False)
+    _PLANS.move_to_end(key)
+    return copy.deepcopy(_PLANS[key])
+
+
+def _plan_key(scene: SurgicalScene, technique: Technique) -> str:
+    """A digest of everything :func:`_search_throws` reads: the technique's order and entry side, the
+    stitch points and needle, the model's kinematic tree, the live joint and mocap poses, and the
+    instruments' joint limits and home configurations."""
+    cfg, model, data = scene.config, scene.model, scene.data
+    digest = hashlib.sha1(repr((technique.direction, technique.entry_side, cfg.needle_radius, cfg.bite,
+                                PLAN_MARGIN)).encode())
+    arrays = [cfg.stitch_points(), data.qpos, data.mocap_pos, data.mocap_quat]
+    arrays += [getattr(model, name) for name in _KINEMATIC_FIELDS]
+    for arm in PSMS:
+        arrays += [scene.arms[arm].lower, scene.arms[arm].upper, scene.home[arm]]
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        digest.update(f"{a.dtype}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _search_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
+    """:func:`plan_throws`' search, run afresh.
 
     One function because the checks are closures over the scene's IK solvers and the search is one
     nested loop in a fixed order (tilt, right grip, left side, left grip, hand-off angle) whose order

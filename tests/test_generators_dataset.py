@@ -160,7 +160,7 @@ def test_rerun_skips_finished_episodes(tiny):
 
 def _generate_cmd(out: Path, workers: int) -> list[str]:
     return [sys.executable, "-m", "stisebench.cli", "generate", "--preset", "tiny", "--out", str(out),
-            "--episodes-per-combination", "2", "--workers", str(workers), "--no-progress"]
+            "--workers", str(workers), "--no-progress"]
 
 
 def _alive_in_group(pgid: int) -> list[int]:
@@ -175,10 +175,11 @@ def _alive_in_group(pgid: int) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from Linux's /proc")
-def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
+def test_sigkill_then_rerun_equals_an_uninterrupted_run(tiny, tmp_path):
+    """`stise generate` on two workers, its parent killed once the first of the three episodes is
+    committed, then run again: the same dataset as the uninterrupted in-process one (`tiny`)."""
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    whole, broken = tmp_path / "whole", tmp_path / "broken"
-    subprocess.run(_generate_cmd(whole, 2), check=True, env=env, cwd=REPO)
+    broken = tmp_path / "broken"
     proc = subprocess.Popen(_generate_cmd(broken, 2), env=env, cwd=REPO, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline:  # kill as soon as the first episode is finished
@@ -200,10 +201,10 @@ def test_sigkill_then_rerun_equals_an_uninterrupted_run(tmp_path):
     for eid in listed:  # nothing half-written is ever listed
         assert (broken / "episodes" / eid / "meta.json").exists()
     n_done = len([d for d in (broken / "episodes").iterdir() if not d.name.startswith(".")])
-    assert n_done < 6, "the kill came too late to interrupt anything"
+    assert n_done < 3, "the kill came too late to interrupt anything"
     subprocess.run(_generate_cmd(broken, 2), check=True, env=env, cwd=REPO)
     assert not [d for d in (broken / "episodes").iterdir() if d.name.startswith(".tmp-")]
-    assert_same_dataset(whole, broken)
+    assert_same_dataset(tiny, broken)
 
 
 def test_ray_executor_gives_the_same_dataset(tiny, tmp_path):

@@ -1,5 +1,7 @@
 """Scripted running suture: label grammar, durations, needle path, technique and style in the motion."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score
@@ -23,10 +25,10 @@ def _tip_logger(log):
 
 @pytest.fixture(scope="module")
 def trials():
-    """21 trials: 7 per technique, surgeons cycling through the five default styles."""
+    """15 trials: every technique with every one of the five default surgeon styles."""
     out = []
     techniques, surgeons = list(TECHNIQUES), list(SURGEONS)
-    for i in range(21):
+    for i in range(15):
         task = TaskSpec(technique=techniques[i % 3], surgeon=surgeons[i % 5], n_throws=N_THROWS,
                         duration_scale=SCALE)
         log = []
@@ -111,12 +113,8 @@ def _as_trial(res, i):
 
 
 def test_dtw_kmeans_recovers_the_technique(trials):
-    """3 techniques x 6 trials, DTW k-means with k = 3 on the PSM kinematics: ARI >= 0.8."""
-    picked = {t: [] for t in TECHNIQUES}
-    for task, res, _ in trials:
-        if len(picked[task.technique]) < 6:
-            picked[task.technique].append(res)
-    items = [_as_trial(r, i) for i, r in enumerate(sum(picked.values(), []))]
+    """3 techniques x 5 surgeons, DTW k-means with k = 3 on the PSM kinematics: ARI >= 0.8."""
+    items = [_as_trial(res, i) for i, (_, res, _) in enumerate(trials)]
     result = cluster_trials(items, ClusterConfig(k_range=(3,), target_hz=2.0, n_init=3, seed=0))
     truth = [t.meta["technique"] for t in items]
     ari = adjusted_rand_score(truth, [result.labels[t.id] for t in items])
@@ -248,3 +246,40 @@ def test_style_overrides_and_variation_are_checked_and_deterministic():
         TaskSpec(style={"swagger": 1.0})
     with pytest.raises(ValueError, match="grip_open"):
         TaskSpec(style={"grip_open": 0.1})
+
+
+def test_a_plan_is_made_once_per_scene_kinematics_and_is_what_the_search_gives():
+    """plan_throws reuses a plan for a scene that agrees on everything the search reads (here:
+    another surgeon, and recoloured geoms), hands out copies that equal a fresh search, and plans
+    afresh when the stitches or an instrument's pose change."""
+    from generators import suture
+    from generators.styles import get_technique
+    from sim.scene import SurgicalScene
+
+    technique = get_technique("right_to_left")
+
+    def scene(**task):
+        task = {"technique": "right_to_left", "n_throws": 2} | task
+        return SurgicalScene(suture.scene_config_for(TaskSpec(**task)))
+
+    def fields(throws):
+        return [[np.asarray(v) for v in dataclasses.astuple(t)] for t in throws]
+
+    suture._PLANS.clear()
+    first = suture.plan_throws(scene(), technique)
+    first[0].entry[:] = 0.0  # the caller's copy, not the kept plan
+    base = scene()
+    again, fresh = suture.plan_throws(base, technique), suture._search_throws(base, technique)
+    assert len(suture._PLANS) == 1 and len(again) == len(fresh) == 2
+    for got, want in zip(fields(again), fields(fresh)):
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+    tinted = scene(surgeon="surgeon_e")
+    tinted.model.geom_rgba[:] = 0.5
+    suture.plan_throws(tinted, technique)
+    assert len(suture._PLANS) == 1
+    suture.plan_throws(scene(n_throws=1), technique)
+    moved = scene()
+    moved.data.qpos[moved.arms["psm_left"].qpos_adr[0]] += 0.01
+    suture.plan_throws(moved, technique)
+    assert len(suture._PLANS) == 3
