@@ -9,10 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import generate_bench, render_bench, stream_bench, train_bench
+from benchmarks import generate_bench, render_bench, reuse_bench, stream_bench, train_bench
 
 BENCHMARKS = {"render": render_bench.run, "generate": generate_bench.run, "train": train_bench.run,
-              "stream": stream_bench.run}
+              "stream": stream_bench.run, "reuse": reuse_bench.run}
 
 
 def main(argv: list[str] | None = None) -> int:

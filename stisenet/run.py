@@ -34,7 +34,9 @@ frames <= i only. The visual trunk runs once per model frame (its output is per-
 windows (or the stream) read its features. Those features are kept, while the Trial object lives,
 per visual encoder (a digest of the trunk's and the U-Net's weights and the image settings): a
 run's labels and codes, or several runs that share a frozen trunk (as ``stise evaluate`` and
-``stise shift`` train them from one U-Net), read a trial's video once.
+``stise shift`` train them from one U-Net), read a trial's video once. Runs whose trunks differ
+(another seed's mask-channel filters) but share a U-Net still predict each video's masks once in a
+process: a frozen U-Net keeps them (:mod:`stisenet.unet`).
 
 Real time: :meth:`RunModel.step` takes one model frame of B streams (the run's inputs as above,
 without the T axis, e.g. ``{"kin": (B, K)}``) and the state after the frames before (None at
@@ -43,7 +45,6 @@ the start) and returns that frame's logits (B, C) and the new state.
 
 from __future__ import annotations
 
-import hashlib
 import weakref
 from pathlib import Path
 
@@ -63,6 +64,7 @@ from stisenet.train import (
 )
 from stisenet.config import INFERENCE_MODES, require_causal
 from stisenet.trial import Trial
+from stisenet.unet import weights_digest
 from stisenet.windows import InputSpec, compute_visual_features, model_frame_of
 
 __all__ = ["RunModel", "load_run"]
@@ -265,13 +267,8 @@ class RunModel(nn.Module):
     def _encoder_digest(self) -> str:
         """A digest of everything the per-frame visual features depend on: the trunk's and U-Net's
         weights and the pooling grid (hashed on every call, so a changed weight gives a new key)."""
-        digest = hashlib.sha1(repr(self.model.config.vis_grid).encode())
-        modules = [self.model.extractors["vis"].trunk, self.model.unet]
-        for module in (m for m in modules if m is not None):
-            for name, tensor in module.state_dict().items():
-                digest.update(name.encode())
-                digest.update(tensor.detach().cpu().numpy().tobytes())
-        return digest.hexdigest()
+        return weights_digest(self.model.extractors["vis"].trunk, self.model.unet,
+                              salt=repr(self.model.config.vis_grid))
 
 
 #: Trial -> {(encoder digest, fps, image size, channels): (n, F) CPU features}; an entry goes with its trial.

@@ -12,9 +12,16 @@ scaled to [0, 1] (0, 0.5, 1).
 Normalisation is GroupNorm, not BatchNorm: statistics stay within one frame, so the visual trunk
 (which shares this encoder) is causal in training too, and a frozen U-Net holds no running
 statistics that could drift.
+
+A frozen U-Net keeps the masks it predicted (:data:`MASKS_KEPT_BYTES` of them, newest last), by a
+digest of its weights and of the input batch: every model that shares the U-Net, and every seed of
+an experiment scored in one process, reads a video's masks once. Predicting a mask is most of what
+reading a frame costs (about three quarters at 64x64, the rest the visual trunk).
 """
 
+import hashlib
 import math
+from collections import OrderedDict
 
 import numpy as np
 import torch
@@ -164,8 +171,24 @@ class UNet(nn.Module):
 
     @torch.no_grad()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-pixel class ids: (N, in_channels, H, W) -> (N, H, W) int64."""
-        return self(x).argmax(dim=1)  # (N, H, W)
+        """Per-pixel class ids: (N, in_channels, H, W) -> (N, H, W) int64.
+
+        Once frozen, a batch predicted before by the same weights is answered from the kept
+        masks (the same ids, bit for bit: the key is the weights' and the batch's bytes)."""
+        if not self.frozen:
+            return self(x).argmax(dim=1)  # (N, H, W)
+        digest = hashlib.sha1(weights_digest(self).encode())
+        digest.update(f"{x.dtype}{tuple(x.shape)}".encode())
+        digest.update(x.detach().cpu().contiguous().numpy().tobytes())
+        key = digest.hexdigest()
+        kept = _MASKS.get(key)
+        if kept is None:
+            kept = self(x).argmax(dim=1).to(torch.uint8).cpu()  # (N, H, W); ids < n_classes <= 255
+            _keep_mask(key, kept)
+        else:
+            _MASKS.move_to_end(key)
+        return kept.to(device=x.device, dtype=torch.int64)
+
 
     def freeze(self) -> "UNet":
         """Stop all training of this model: no parameter requires grad and it stays in eval mode."""
@@ -175,3 +198,29 @@ class UNet(nn.Module):
 
     def train(self, mode: bool = True) -> "UNet":
         return super().train(mode and not self.frozen)
+
+
+def weights_digest(*modules: nn.Module | None, salt: str = "") -> str:
+    """A digest of the modules' weights (None: skipped) and `salt`: equal only for equal weights.
+    Hashed anew on every call, so it follows any change to a weight."""
+    digest = hashlib.sha1(salt.encode())
+    for module in (m for m in modules if m is not None):
+        for name, tensor in module.state_dict().items():
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+#: The masks frozen U-Nets predicted in this process: key -> (N, H, W) uint8 CPU ids, newest last.
+_MASKS: OrderedDict[str, torch.Tensor] = OrderedDict()
+#: At most this many bytes of masks are kept (about 250 000 frames at 64x64); the oldest go first.
+MASKS_KEPT_BYTES = 1 << 30
+_kept_bytes = 0
+
+
+def _keep_mask(key: str, mask: torch.Tensor) -> None:
+    global _kept_bytes
+    _MASKS[key] = mask
+    _kept_bytes += mask.numel()
+    while _kept_bytes > MASKS_KEPT_BYTES and len(_MASKS) > 1:
+        _kept_bytes -= _MASKS.popitem(last=False)[1].numel()
