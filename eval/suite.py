@@ -178,10 +178,19 @@ def read_suite(folder: str | Path, *, complete: bool = True) -> dict[str, Any]:
     return manifest
 
 
-def build_suite(name: str, out: str | Path, *, workers: int = 1, progress: bool = True) -> Path:
+def build_suite(name: str, out: str | Path, *, workers: int = 1, progress: bool = True,
+                adopt: bool = False) -> Path:
     """Build (or finish) suite `name` in `out`; returns `out`. Rerunning resumes; nothing is regenerated.
 
-    Raises :class:`SuiteError` when `out` holds another suite or version, or other files.
+    With `adopt`, `out` may instead be the folder of a ``stise shift`` run made with the suite's
+    settings (``--preset invariance --train nominal --severities 1,2,3,4,5 --test-episodes 1``,
+    every factor, as ``experiments/sensitivity.py`` runs it): its datasets become the suite's and
+    the rest is generated. It is checked first (:func:`_check_adoptable`), and refused with
+    nothing written, unless its test sweep's base spec, its nominal training data's spec and the
+    generator that wrote them are the suite's.
+
+    Raises :class:`SuiteError` when `out` holds another suite or version, or (without `adopt`)
+    other files.
     """
     from eval.shift import prepare_data
 
@@ -194,7 +203,10 @@ def build_suite(name: str, out: str | Path, *, workers: int = 1, progress: bool 
             raise SuiteError(f"{out} holds suite {old.get('name')} version {old.get('version')}, not "
                              f"{manifest['name']} {manifest['version']}; choose another --out")
     elif out.exists() and any(out.iterdir()):
-        raise SuiteError(f"{out} is not empty and holds no suite; choose a new or empty --out")
+        if not adopt:
+            raise SuiteError(f"{out} is not empty and holds no suite; choose a new or empty --out "
+                             "(or --adopt it, if it is a `stise shift` run with the suite's settings)")
+        _check_adoptable(suite, out, manifest)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / SUITE_FILE, json.dumps(manifest | {"complete": False}, indent=1))
     sweep, data = prepare_data(suite.spec(), out, regimes=("nominal",), factors=suite.factors,
@@ -206,6 +218,36 @@ def build_suite(name: str, out: str | Path, *, workers: int = 1, progress: bool 
     manifest["sizes"] = _sizes(sweep, data["nominal"])
     atomic_write_text(out / SUITE_FILE, json.dumps(manifest | {"complete": True}, indent=1))
     return out
+
+
+def _check_adoptable(suite: SuiteDef, out: Path, manifest: dict) -> None:
+    """Raise :class:`SuiteError` unless `out` is a ``stise shift`` folder with the suite's data so far:
+    a test sweep of the suite's test spec and nominal training data of its spec, by this generator
+    (every sweep level and episode derives from those two specs, and each is checked again as it
+    resumes)."""
+    from eval.shift import training_spec
+    from generators.format import GENERATOR_VERSION
+
+    def fail(why: str) -> None:
+        raise SuiteError(f"{out} cannot be adopted as suite {manifest['name']} {manifest['version']}: {why}; "
+                         "build the suite in a new folder")
+
+    sweep, train = out / "test" / "sweep.json", out / "nominal" / "data" / "dataset.json"
+    for path in (sweep, train, out / "test" / "nominal" / "dataset.json"):
+        if not path.is_file():
+            fail(f"it has no {path.relative_to(out)} (not a `stise shift` run of the nominal regime?)")
+    def as_stored(spec: dict) -> dict:
+        return json.loads(json.dumps(spec))
+
+    if json.loads(sweep.read_text()).get("base_spec") != as_stored(manifest["test_spec"]):
+        fail("its test sweep is of another spec (the suite's is `stise shift --preset invariance "
+             f"--test-episodes {suite.test_episodes}`)")
+    if json.loads(train.read_text()).get("spec") != as_stored(training_spec(suite.spec(), "nominal").to_dict()):
+        fail("its nominal training data is of another spec")
+    for path in (train, out / "test" / "nominal" / "dataset.json"):
+        version = json.loads(path.read_text()).get("generator_version")
+        if version != GENERATOR_VERSION:
+            fail(f"{path.parent.relative_to(out)} was written by generator {version}, this is {GENERATOR_VERSION}")
 
 
 def _sizes(sweep: Path, train: Path) -> dict[str, Any]:

@@ -24,6 +24,9 @@ def add_suite(sub) -> None:
     b.add_argument("--name", default="stisebench-c", choices=list(SUITES), help="the suite (default stisebench-c)")
     b.add_argument("--out", required=True, help="the suite's folder (new, empty, or this suite's)")
     b.add_argument("--workers", type=int, default=1, help="generation worker processes (default 1)")
+    b.add_argument("--adopt", action="store_true",
+                   help="--out is a `stise shift` run with the suite's settings (as experiments/sensitivity.py "
+                        "makes): take its data as the suite's, checked, and generate only what it lacks")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=_build)
     r = what.add_parser("reference", help="train the reference probes on the training split and store their errors")
@@ -48,7 +51,7 @@ def _build(args) -> int:
 
     if args.workers < 1:
         raise CliError(f"--workers is {args.workers}; use a positive integer")
-    out = build_suite(args.name, args.out, workers=args.workers, progress=not args.no_progress)
+    out = build_suite(args.name, args.out, workers=args.workers, progress=not args.no_progress, adopt=args.adopt)
     m = read_suite(out)
     sizes = m["sizes"]
     print(f"suite: {out} ({m['name']} {m['version']}): {sizes['test_datasets']} test datasets of "

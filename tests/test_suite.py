@@ -67,6 +67,37 @@ def test_another_suite_or_a_foreign_folder_is_refused(suite, tmp_path):
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
 
 
+def test_a_shift_run_with_the_suites_settings_is_adopted_and_another_is_refused(suite, tmp_path, capsys):
+    """`build --adopt` takes a folder holding the suite's data without its suite.json (what a
+    `stise shift` run of the suite's settings leaves) and regenerates nothing; a folder whose
+    training data is of another spec is refused with one line and left as it was."""
+    import shutil
+
+    folder, _ = suite
+    run = tmp_path / "shift-run"
+    shutil.copytree(folder, run)
+    for name in ("suite.json", "reference.json"):
+        (run / name).unlink()
+    before = _tree(run)
+    assert main(["suite", "build", "--name", "tiny", "--out", str(run), "--no-progress"]) == 2
+    assert "--adopt it" in capsys.readouterr().err
+    assert main(["suite", "build", "--name", "tiny", "--out", str(run), "--adopt", "--no-progress"]) == 0
+    after = _tree(run)
+    assert not [p for p in before if "/episodes/" in p and after[p] != before[p]]
+    assert read_suite(run)["sizes"] == read_suite(folder)["sizes"]
+    other = tmp_path / "other-run"
+    shutil.copytree(folder, other)
+    (other / "suite.json").unlink()
+    header = json.loads((other / "nominal" / "data" / "dataset.json").read_text())
+    header["spec"]["seed"] += 1
+    (other / "nominal" / "data" / "dataset.json").write_text(json.dumps(header))
+    before = _tree(other)
+    assert main(["suite", "build", "--name", "tiny", "--out", str(other), "--adopt", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot be adopted" in err and "nominal training data is of another spec" in err and "\n" not in err
+    assert _tree(other) == before
+
+
 def test_the_reference_is_each_factors_probe(suite):
     folder, reference = suite
     assert reference["probes"] == {"image.noise": "na:vis", "kinematics.noise": "na:kin"}
