@@ -3,11 +3,12 @@
 - ``plans``: generating the same vertical-seam episode's scene at two sweep levels in one process
   (what ``stise sweep`` with one worker, or ``stise shift``'s test sweep, does for each level):
   the throw plan kept from the first level (:func:`generators.suture.plan_throws`) against
-  searching it again for the second. Timed: the two ``run_trial`` calls of the second level.
+  searching it again for the second. Timed: the second level's ``run_trial``, simulated without
+  rendering (rendering, which the plan does not touch, would add the same time to both sides).
 - ``masks``: the visual features of a dataset's videos for three vision models that share one
   frozen U-Net but not their trunks (three seeds' runs, the mask-channel filters differ), as one
-  ``stise suite score`` or ``stise shift`` process reads them: masks kept by the U-Net
-  (:mod:`stisenet.unet`) against predicted for every model.
+  ``stise suite score`` or ``stise shift`` process reads them (``compute_visual_features``):
+  masks kept by the U-Net (:mod:`stisenet.unet`) against predicted for every model.
 
 Neither reuse changes a result (the tests check the arrays); the figures are speedups of the part
 of the work they touch, not of a whole command.
@@ -79,11 +80,11 @@ def _masks() -> dict:
         spec = InputSpec(modalities=("vis",), image_size=config.image_size, in_channels=3)
 
         def read(kept: bool) -> float:
-            unet_module._MASKS.clear()
+            unet_module.clear_masks()
             start = time.perf_counter()
             for model in models:
                 if not kept:
-                    unet_module._MASKS.clear()
+                    unet_module.clear_masks()
                 compute_visual_features(trials, spec, model.frame_features)
             return time.perf_counter() - start
 

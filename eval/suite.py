@@ -186,8 +186,9 @@ def build_suite(name: str, out: str | Path, *, workers: int = 1, progress: bool 
     settings (``--preset invariance --train nominal --severities 1,2,3,4,5 --test-episodes 1``,
     every factor, as ``experiments/sensitivity.py`` runs it): its datasets become the suite's and
     the rest is generated. It is checked first (:func:`_check_adoptable`), and refused with
-    nothing written, unless its test sweep's base spec, its nominal training data's spec and the
-    generator that wrote them are the suite's.
+    nothing written, unless its test sweep's base spec and levels, its nominal training data's spec
+    and the generator that wrote them are the suite's. (:func:`make_reference` on such a folder
+    rewrites the run's ``shift.json``, ``shift.md`` and ``curves.json`` with its own results.)
 
     Raises :class:`SuiteError` when `out` holds another suite or version, or (without `adopt`)
     other files.
@@ -239,9 +240,14 @@ def _check_adoptable(suite: SuiteDef, out: Path, manifest: dict) -> None:
     def as_stored(spec: dict) -> dict:
         return json.loads(json.dumps(spec))
 
-    if json.loads(sweep.read_text()).get("base_spec") != as_stored(manifest["test_spec"]):
+    stored = json.loads(sweep.read_text())
+    if stored.get("base_spec") != as_stored(manifest["test_spec"]):
         fail("its test sweep is of another spec (the suite's is `stise shift --preset invariance "
              f"--test-episodes {suite.test_episodes}`)")
+    levels = ["nominal"] + [f"{f}=s{s}" for f in manifest["factors"] for s in manifest["severities"]]
+    if [lv.get("dataset") for lv in stored.get("levels", [])] != levels:
+        fail("its test sweep has other factors or severities than the suite's (every factor of "
+             f"{len(manifest['factors'])} at severities {','.join(map(str, manifest['severities']))})")
     if json.loads(train.read_text()).get("spec") != as_stored(training_spec(suite.spec(), "nominal").to_dict()):
         fail("its nominal training data is of another spec")
     for path in (train, out / "test" / "nominal" / "dataset.json"):

@@ -12,8 +12,9 @@ severity 5 costs its probe at least ``eval.shift.BITE`` (10) points.
 The data, the U-Net and the seed-0 probes are those of the ``stisebench-c`` suite's reference
 (:mod:`eval.suite`: the same preset, test sweep, training split, probes and budget), so this run's
 ``--out`` can itself become the suite folder: ``stise suite build --out OUT --adopt`` checks that
-its data is the suite's and finds every dataset made, and ``stise suite reference --suite OUT``
-reads seed 0's scores back. (Links to its folders do not do it: the runs' configs name the U-Net by
+its data is the suite's (this script's default severities, every factor) and finds every dataset
+made, and ``stise suite reference --suite OUT`` reads seed 0's scores back (rewriting OUT's
+shift.json, shift.md and curves.json with them: write this run's tables first). (Links to its folders do not do it: the runs' configs name the U-Net by
 its path, so runs reached through another folder differ.)
 
     python experiments/sensitivity.py --out runs/sensitivity

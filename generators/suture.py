@@ -192,10 +192,11 @@ def _drive_geometry(cfg: SceneConfig, e: np.ndarray, x: np.ndarray, tilt: float)
 _PLANS: OrderedDict[str, list[Throw]] = OrderedDict()
 PLANS_KEPT = 64
 #: The model arrays forward kinematics and the site Jacobians read (:func:`_plan_key` hashes them).
-_KINEMATIC_FIELDS = ("body_parentid", "body_rootid", "body_jntnum", "body_jntadr", "body_mocapid", "body_pos",
-                     "body_quat", "body_ipos", "body_iquat", "body_mass", "jnt_type", "jnt_qposadr",
-                     "jnt_dofadr", "jnt_bodyid", "jnt_pos", "jnt_axis", "jnt_range", "dof_bodyid",
-                     "dof_parentid", "site_bodyid", "site_pos", "site_quat")
+_KINEMATIC_FIELDS = ("qpos0", "body_parentid", "body_rootid", "body_jntnum", "body_jntadr", "body_dofnum",
+                     "body_dofadr", "body_mocapid", "body_sameframe", "body_pos", "body_quat", "body_ipos",
+                     "body_iquat", "body_mass", "jnt_type", "jnt_qposadr", "jnt_dofadr", "jnt_bodyid",
+                     "jnt_pos", "jnt_axis", "jnt_range", "dof_bodyid", "dof_parentid", "site_bodyid",
+                     "site_sameframe", "site_pos", "site_quat")
 
 
 def plan_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
@@ -215,7 +216,7 @@ def plan_throws(scene: SurgicalScene, technique: Technique) -> list[Throw]:
     key = _plan_key(scene, technique)
     if key not in _PLANS:
         _PLANS[key] = _search_throws(scene, technique)
-        while len(_PLANS) > PLANS_KEPT:
+        while len(_PLANS) > max(PLANS_KEPT, 1):
             _PLANS.popitem(last=False)
     _PLANS.move_to_end(key)
     return copy.deepcopy(_PLANS[key])
@@ -227,7 +228,7 @@ def _plan_key(scene: SurgicalScene, technique: Technique) -> str:
     instruments' joint limits and home configurations."""
     cfg, model, data = scene.config, scene.model, scene.data
     digest = hashlib.sha1(repr((technique.direction, technique.entry_side, cfg.needle_radius, cfg.bite,
-                                PLAN_MARGIN)).encode())
+                                PLAN_MARGIN, PRE_ENTRY, PUSH_END, EXTRACT_END)).encode())
     arrays = [cfg.stitch_points(), data.qpos, data.mocap_pos, data.mocap_quat]
     arrays += [getattr(model, name) for name in _KINEMATIC_FIELDS]
     for arm in PSMS:

@@ -13,12 +13,14 @@ Normalisation is GroupNorm, not BatchNorm: statistics stay within one frame, so 
 (which shares this encoder) is causal in training too, and a frozen U-Net holds no running
 statistics that could drift.
 
-A frozen U-Net keeps the masks it predicted (:data:`MASKS_KEPT_BYTES` of them, newest last), by a
-digest of its weights and of the input batch: every model that shares the U-Net, and every seed of
+A frozen U-Net keeps the masks it predicted while a trial's frames are read once
+(:func:`keeping_masks`; at most :data:`MASKS_KEPT_BYTES`, newest last), by a digest of its weights,
+device and the input batch: every model that shares the U-Net, and every seed of
 an experiment scored in one process, reads a video's masks once. Predicting a mask is most of what
 reading a frame costs (about three quarters at 64x64, the rest the visual trunk).
 """
 
+import contextlib
 import hashlib
 import math
 from collections import OrderedDict
@@ -173,12 +175,13 @@ class UNet(nn.Module):
     def predict(self, x: torch.Tensor) -> torch.Tensor:
         """Per-pixel class ids: (N, in_channels, H, W) -> (N, H, W) int64.
 
-        Once frozen, a batch predicted before by the same weights is answered from the kept
-        masks (the same ids, bit for bit: the key is the weights' and the batch's bytes)."""
-        if not self.frozen:
+        Once frozen, and inside :func:`keeping_masks`, a batch predicted before by the same weights
+        on the same device is answered from the kept masks (the same ids, bit for bit: the key is
+        the weights' and the batch's bytes)."""
+        if not (self.frozen and _keeping[0] and self.n_classes <= 256):
             return self(x).argmax(dim=1)  # (N, H, W)
         digest = hashlib.sha1(weights_digest(self).encode())
-        digest.update(f"{x.dtype}{tuple(x.shape)}".encode())
+        digest.update(f"{x.device}{next(self.parameters()).device}{x.dtype}{tuple(x.shape)}".encode())
         digest.update(x.detach().cpu().contiguous().numpy().tobytes())
         key = digest.hexdigest()
         kept = _MASKS.get(key)
@@ -216,6 +219,28 @@ _MASKS: OrderedDict[str, torch.Tensor] = OrderedDict()
 #: At most this many bytes of masks are kept (about 250 000 frames at 64x64); the oldest go first.
 MASKS_KEPT_BYTES = 1 << 30
 _kept_bytes = 0
+_keeping = [False]  # inside keeping_masks()
+
+
+@contextlib.contextmanager
+def keeping_masks():
+    """Within this block frozen U-Nets keep the masks they predict and answer repeated batches
+    from them. :func:`stisenet.windows.compute_visual_features` (reading every frame of a trial once,
+    to train on frozen features or to score) opens it; training on images does not, since its
+    batches seldom repeat."""
+    before = _keeping[0]
+    _keeping[0] = True
+    try:
+        yield
+    finally:
+        _keeping[0] = before
+
+
+def clear_masks() -> None:
+    """Forget every kept mask."""
+    global _kept_bytes
+    _MASKS.clear()
+    _kept_bytes = 0
 
 
 def _keep_mask(key: str, mask: torch.Tensor) -> None:

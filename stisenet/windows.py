@@ -59,7 +59,7 @@ from generators.fileio import strict_from_dict
 from generators.frames import JIGSAWS_CAMERA_SIGNS, POSE_ONLY_IMAGE, psm_in_camera_frame  # re-exported here
 from stisenet.config import KIN_CENTERS, KIN_FRAMES, KIN_SOURCES, MODALITIES, StiseNetConfig  # KIN_* re-exported
 from stisenet.trial import Trial
-from stisenet.unet import mask_to_channel, to_paper_classes
+from stisenet.unet import keeping_masks, mask_to_channel, to_paper_classes
 
 __all__ = [
     "FEATURE_FIELDS",
@@ -594,7 +594,7 @@ def compute_visual_features(trials: Sequence[Trial], spec: InputSpec,
         Trial id -> (n_model_frames, F) float32 CPU tensor, for :class:`WindowDataset`.
     """
     features = {}
-    with torch.no_grad():
+    with torch.no_grad(), keeping_masks():
         for trial in trials:
             frames = spec.frames(trial)
             chunks = [encoder(vis_to_float(torch.from_numpy(frames[i:i + batch_size])).to(device)).float().cpu()

@@ -356,25 +356,30 @@ def test_unet_segments_and_freezes():
 
 
 def test_a_frozen_unet_predicts_a_batch_once_per_weights():
-    """Kept masks are the ids a fresh forward pass gives; another batch or changed weights are
-    predicted afresh; a U-Net still training keeps nothing."""
+    """Inside keeping_masks, kept masks are the ids a fresh forward pass gives; another batch or
+    changed weights are predicted afresh; a U-Net still training, or a call outside the block,
+    keeps nothing."""
     from stisenet import unet as unet_module
 
     torch.manual_seed(0)
     net, x = UNet(width=4, depth=3), torch.rand(5, 3, S, S)
-    unet_module._MASKS.clear()
-    net.predict(x)
-    assert len(unet_module._MASKS) == 0
-    net.freeze()
-    first = net.predict(x)
-    assert len(unet_module._MASKS) == 1 and first.dtype == torch.int64
-    assert torch.equal(first, net(x).argmax(dim=1))
-    assert torch.equal(net.predict(x.clone()), first) and len(unet_module._MASKS) == 1
-    net.predict(x[:4])
-    assert len(unet_module._MASKS) == 2
-    with torch.no_grad():
-        net.head.bias += torch.tensor([0.0, 0.0, 100.0])  # every pixel now class 2
-    assert (net.predict(x) == 2).all() and len(unet_module._MASKS) == 3
+    unet_module.clear_masks()
+    with unet_module.keeping_masks():
+        net.predict(x)
+        assert len(unet_module._MASKS) == 0
+        net.freeze()
+        first = net.predict(x)
+        assert len(unet_module._MASKS) == 1 and first.dtype == torch.int64
+        assert torch.equal(first, net(x).argmax(dim=1))
+        assert torch.equal(net.predict(x.clone()), first) and len(unet_module._MASKS) == 1
+        net.predict(x[:4])
+        assert len(unet_module._MASKS) == 2
+        with torch.no_grad():
+            net.head.bias += torch.tensor([0.0, 0.0, 100.0])  # every pixel now class 2
+        assert (net.predict(x) == 2).all() and len(unet_module._MASKS) == 3
+    net.predict(torch.rand(2, 3, S, S))
+    assert len(unet_module._MASKS) == 3
+    unet_module.clear_masks()
 
 
 # (6) sanity: a tiny model overfits a tiny batch ---------------------------------------------------

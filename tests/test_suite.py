@@ -96,6 +96,16 @@ def test_a_shift_run_with_the_suites_settings_is_adopted_and_another_is_refused(
     err = capsys.readouterr().err.strip()
     assert "cannot be adopted" in err and "nominal training data is of another spec" in err and "\n" not in err
     assert _tree(other) == before
+    fewer = tmp_path / "fewer-levels"
+    shutil.copytree(folder, fewer)
+    (fewer / "suite.json").unlink()
+    sweep = json.loads((fewer / "test" / "sweep.json").read_text())
+    sweep["levels"] = sweep["levels"][:-1]  # a shift run at fewer severities
+    (fewer / "test" / "sweep.json").write_text(json.dumps(sweep))
+    before = _tree(fewer)
+    assert main(["suite", "build", "--name", "tiny", "--out", str(fewer), "--adopt", "--no-progress"]) == 2
+    assert "other factors or severities" in capsys.readouterr().err
+    assert _tree(fewer) == before
 
 
 def test_the_reference_is_each_factors_probe(suite):
