@@ -233,27 +233,28 @@ def _check_adoptable(suite: SuiteDef, out: Path, manifest: dict) -> None:
         raise SuiteError(f"{out} cannot be adopted as suite {manifest['name']} {manifest['version']}: {why}; "
                          "build the suite in a new folder")
 
-    sweep, train = out / "test" / "sweep.json", out / "nominal" / "data" / "dataset.json"
-    for path in (sweep, train, out / "test" / "nominal" / "dataset.json"):
-        if not path.is_file():
-            fail(f"it has no {path.relative_to(out)} (not a `stise shift` run of the nominal regime?)")
     def as_stored(spec: dict) -> dict:
         return json.loads(json.dumps(spec))
 
-    stored = json.loads(sweep.read_text())
-    if stored.get("base_spec") != as_stored(manifest["test_spec"]):
+    paths = {"sweep": out / "test" / "sweep.json", "train": out / "nominal" / "data" / "dataset.json",
+             "test": out / "test" / "nominal" / "dataset.json"}
+    for path in paths.values():
+        if not path.is_file():
+            fail(f"it has no {path.relative_to(out)} (not a `stise shift` run of the nominal regime?)")
+    sweep, train, test = (json.loads(paths[k].read_text()) for k in ("sweep", "train", "test"))
+    if sweep.get("base_spec") != as_stored(manifest["test_spec"]):
         fail("its test sweep is of another spec (the suite's is `stise shift --preset invariance "
              f"--test-episodes {suite.test_episodes}`)")
     levels = ["nominal"] + [f"{f}=s{s}" for f in manifest["factors"] for s in manifest["severities"]]
-    if [lv.get("dataset") for lv in stored.get("levels", [])] != levels:
+    if [lv.get("dataset") for lv in sweep.get("levels", [])] != levels:
         fail("its test sweep has other factors or severities than the suite's (every factor of "
              f"{len(manifest['factors'])} at severities {','.join(map(str, manifest['severities']))})")
-    if json.loads(train.read_text()).get("spec") != as_stored(training_spec(suite.spec(), "nominal").to_dict()):
+    if train.get("spec") != as_stored(training_spec(suite.spec(), "nominal").to_dict()):
         fail("its nominal training data is of another spec")
-    for path in (train, out / "test" / "nominal" / "dataset.json"):
-        version = json.loads(path.read_text()).get("generator_version")
-        if version != GENERATOR_VERSION:
-            fail(f"{path.parent.relative_to(out)} was written by generator {version}, this is {GENERATOR_VERSION}")
+    for key, header in (("train", train), ("test", test)):
+        if header.get("generator_version") != GENERATOR_VERSION:
+            fail(f"{paths[key].parent.relative_to(out)} was written by generator "
+                 f"{header.get('generator_version')}, this is {GENERATOR_VERSION}")
 
 
 def _sizes(sweep: Path, train: Path) -> dict[str, Any]:

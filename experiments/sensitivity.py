@@ -14,8 +14,9 @@ The data, the U-Net and the seed-0 probes are those of the ``stisebench-c`` suit
 ``--out`` can itself become the suite folder: ``stise suite build --out OUT --adopt`` checks that
 its data is the suite's (this script's default severities, every factor) and finds every dataset
 made, and ``stise suite reference --suite OUT`` reads seed 0's scores back (rewriting OUT's
-shift.json, shift.md and curves.json with them: write this run's tables first). (Links to its folders do not do it: the runs' configs name the U-Net by
-its path, so runs reached through another folder differ.)
+shift.json, shift.md and curves.json with them: write this run's tables first). Links to its
+folders do not do it: the runs' configs name the U-Net by its path, so runs reached through
+another folder differ.
 
     python experiments/sensitivity.py --out runs/sensitivity
 

@@ -178,7 +178,7 @@ class UNet(nn.Module):
         Once frozen, and inside :func:`keeping_masks`, a batch predicted before by the same weights
         on the same device is answered from the kept masks (the same ids, bit for bit: the key is
         the weights' and the batch's bytes)."""
-        if not (self.frozen and _keeping[0] and self.n_classes <= 256):
+        if not (self.frozen and _keeping and self.n_classes <= 256):
             return self(x).argmax(dim=1)  # (N, H, W)
         digest = hashlib.sha1(weights_digest(self).encode())
         digest.update(f"{x.device}{next(self.parameters()).device}{x.dtype}{tuple(x.shape)}".encode())
@@ -191,7 +191,6 @@ class UNet(nn.Module):
         else:
             _MASKS.move_to_end(key)
         return kept.to(device=x.device, dtype=torch.int64)
-
 
     def freeze(self) -> "UNet":
         """Stop all training of this model: no parameter requires grad and it stays in eval mode."""
@@ -219,7 +218,7 @@ _MASKS: OrderedDict[str, torch.Tensor] = OrderedDict()
 #: At most this many bytes of masks are kept (about 250 000 frames at 64x64); the oldest go first.
 MASKS_KEPT_BYTES = 1 << 30
 _kept_bytes = 0
-_keeping = [False]  # inside keeping_masks()
+_keeping = False  # inside keeping_masks()
 
 
 @contextlib.contextmanager
@@ -228,12 +227,12 @@ def keeping_masks():
     from them. :func:`stisenet.windows.compute_visual_features` (reading every frame of a trial once,
     to train on frozen features or to score) opens it; training on images does not, since its
     batches seldom repeat."""
-    before = _keeping[0]
-    _keeping[0] = True
+    global _keeping
+    before, _keeping = _keeping, True
     try:
         yield
     finally:
-        _keeping[0] = before
+        _keeping = before
 
 
 def clear_masks() -> None:
